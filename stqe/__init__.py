@@ -1,0 +1,26 @@
+"""stqe: sample-efficient, self-tuning off-policy deep RL (SAC, REDQ, AQE, STQE, TQC, ACC-TQC).
+
+All six algorithms are presets of one vectorized ensemble actor-critic (see DESIGN in docs/).
+"""
+
+from stqe.api import ACCTQC, AQE, REDQ, SAC, STQE, TQC, Algorithm, load
+from stqe.config import Config
+from stqe.errors import StqeError
+from stqe.presets import PRESETS, make_config
+
+__version__ = "0.1.0"
+__all__ = [
+    "ACCTQC",
+    "AQE",
+    "PRESETS",
+    "REDQ",
+    "SAC",
+    "STQE",
+    "TQC",
+    "Algorithm",
+    "Config",
+    "StqeError",
+    "__version__",
+    "load",
+    "make_config",
+]

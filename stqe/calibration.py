@@ -1,0 +1,185 @@
+"""Monte-Carlo return tracking and the ACC drop-count calibrator (ALGORITHMS.md §5, §6.2).
+
+Sign convention (the whole library): the bias is ``b = Q̄ − R̄``; ``b > 0`` means the critics
+overestimate and must *raise* the drop count. The original study logged ``(R̄ − Q̄)/ν = −b̃``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = Σ_{k≥t} γ^{k−t} r_k within one episode; no bootstrap at a time-limit cut (§5)."""
+    out = np.empty(len(rewards), dtype=np.float64)
+    acc = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        acc = float(rewards[t]) + gamma * acc
+        out[t] = acc
+    return out
+
+
+@dataclass
+class Episode:
+    """A finished training episode: its first global transition number and MC returns."""
+
+    start: int  # global transition count of its first step (buffer index = start % capacity)
+    returns: np.ndarray
+
+
+class ReturnTracker:
+    """Collects the MC returns of finished training episodes with references to their (s, a).
+
+    References are global transition numbers; ``indices`` maps them into the replay ring, so
+    buffer wrap-around is handled. Episodes that began in the uniform-random warm-up are skipped
+    unless ``include_warmup``.
+    """
+
+    def __init__(self, gamma: float, include_warmup: bool = False) -> None:
+        self.gamma, self.include_warmup = gamma, include_warmup
+        self.episodes: deque[Episode] = deque()
+        self._rewards: list[float] = []
+        self._start: int | None = None
+        self._start_in_warmup = False
+
+    def observe(self, transition: int, reward: float, in_warmup: bool) -> None:
+        """Record one step; ``transition`` is the buffer's global count of this transition."""
+        if self._start is None:
+            self._start, self._start_in_warmup = transition, in_warmup
+        self._rewards.append(float(reward))
+
+    def end_episode(self) -> None:
+        """Close the running episode (terminal or time-limit cut) and store its returns."""
+        if self._start is not None and (self.include_warmup or not self._start_in_warmup):
+            rets = discounted_returns(np.asarray(self._rewards), self.gamma)
+            self.episodes.append(Episode(self._start, rets))
+        self._rewards, self._start = [], None
+
+    @property
+    def num_pairs(self) -> int:
+        return sum(len(e.returns) for e in self.episodes)
+
+    def pairs(self, capacity: int) -> tuple[np.ndarray, np.ndarray]:
+        """Ring-buffer indices of every tracked pair and their MC returns (oldest first)."""
+        if not self.episodes:
+            return np.zeros(0, np.int64), np.zeros(0)
+        idx = np.concatenate(
+            [(e.start + np.arange(len(e.returns))) % capacity for e in self.episodes]
+        )
+        return idx, np.concatenate([e.returns for e in self.episodes])
+
+    def prune(self, window: int, newest: int, capacity: int) -> None:
+        """Drop whole episodes, oldest first, until at most ``window`` pairs remain; also drop
+        any episode whose transitions the ring has overwritten (``newest`` = buffer total)."""
+        n = self.num_pairs
+        while self.episodes and (n > window or newest - self.episodes[0].start > capacity):
+            n -= len(self.episodes.popleft().returns)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "episodes": [(e.start, e.returns.copy()) for e in self.episodes],
+            "rewards": list(self._rewards),
+            "start": self._start,
+            "start_in_warmup": self._start_in_warmup,
+        }
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        self.episodes = deque(Episode(a, np.asarray(b)) for a, b in s["episodes"])
+        self._rewards, self._start = list(s["rewards"]), s["start"]
+        self._start_in_warmup = s["start_in_warmup"]
+
+
+@dataclass
+class CalibrationRecord:
+    """One row of calibration.csv."""
+
+    env_step: int
+    grad_step: int
+    knob_before: float
+    knob_after: float
+    drop: int
+    q_mean: float
+    return_mean: float
+    bias: float
+    nu: float
+    bias_normalized: float
+    pairs: int
+
+
+class DropCalibrator:
+    """ACC rule on a continuous drop knob κ (§5 steps 5–7, §6.2).
+
+    ν₁ = |b₁|, then ν ← (1 − c)·ν + c·|b|;  b̃ = b / (ν + 1e-8);  κ ← clip(κ + λ·b̃, 0, κ_max).
+    The rule's integer drop is ``round_half_even(scale · κ)`` (scale 1 for STQE's K, E for
+    ACC-TQC's d per member). ``apply`` pushes that integer into the rule.
+    """
+
+    EPS = 1e-8
+
+    def __init__(
+        self,
+        init: float,
+        maximum: float,
+        scale: float,
+        lr: float,
+        ema: float,
+        apply: Callable[[int], None],
+    ) -> None:
+        self.kappa, self.maximum, self.scale = float(init), float(maximum), float(scale)
+        self.lr, self.ema, self.apply = lr, ema, apply
+        self.nu: float | None = None
+        self.count = 0
+        self.apply(self.drop)
+
+    @property
+    def drop(self) -> int:
+        """Integer drop used by the rule: round half to even (Python's ``round``)."""
+        return round(self.scale * self.kappa)
+
+    def step_normalized(self, b_tilde: float) -> float:
+        """κ ← clip(κ + λ·b̃, 0, κ_max) and push the new drop into the rule; returns κ."""
+        self.kappa = min(max(self.kappa + self.lr * b_tilde, 0.0), self.maximum)
+        self.count += 1
+        self.apply(self.drop)
+        return self.kappa
+
+    def update(self, bias: float) -> tuple[float, float]:
+        """One calibration from b = Q̄ − R̄; returns (ν, b̃). The new ν is used (§5 step 5)."""
+        if not math.isfinite(bias):
+            raise FloatingPointError(f"non-finite critic bias {bias}: the critics diverged")
+        self.nu = abs(bias) if self.nu is None else (1 - self.ema) * self.nu + self.ema * abs(bias)
+        b_tilde = bias / (self.nu + self.EPS)
+        self.step_normalized(b_tilde)
+        return self.nu, b_tilde
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"kappa": self.kappa, "nu": self.nu, "count": self.count}
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        self.kappa, self.nu, self.count = s["kappa"], s["nu"], s["count"]
+        self.apply(self.drop)
+
+
+class Schedule:
+    """When a calibration is due: at an episode end, after ``start``, once ``interval`` units
+    (gradient or env steps) have passed since the previous one (for the first: since training
+    began, i.e. from 0)."""
+
+    def __init__(self, interval: int, unit: str, start: int) -> None:
+        if unit not in ("grad_steps", "env_steps"):
+            raise ValueError(f"calib_interval_unit must be grad_steps or env_steps, got {unit!r}")
+        self.interval, self.unit, self.start = interval, unit, start
+        self.last = 0
+
+    def due(self, env_step: int, grad_step: int) -> bool:
+        now = grad_step if self.unit == "grad_steps" else env_step
+        return env_step >= self.start and now - self.last >= self.interval and grad_step > 0
+
+    def mark(self, env_step: int, grad_step: int) -> None:
+        self.last = grad_step if self.unit == "grad_steps" else env_step

@@ -1,0 +1,279 @@
+"""Typed configuration: critic shape, target rule, calibrator, optimisation and the training run.
+
+Every field has a help text (the CLI's ``--help`` is generated from it) and a unique name across
+sections, so ``AQE("Pendulum-v1", utd=10)`` and ``stqe train --utd 10`` address the same field.
+Derived defaults (``None``) are resolved against the environment in :func:`resolve`
+(ALGORITHMS.md §1: target entropy −dim(A); §6.2: κ₀ = ⌈N/2⌉; §5: d_max = 5 of 25 atoms).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from stqe.errors import StqeError
+
+
+def _f(default: Any, help: str, choices: tuple[Any, ...] | None = None) -> Any:
+    """A dataclass field with a help text (and optional choices) for the CLI."""
+    meta: dict[str, Any] = {"help": help}
+    if choices is not None:
+        meta["choices"] = choices
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class CriticConfig:
+    """Shape of the critic ensemble (DESIGN.md: one tensor (E, B, K) per forward pass)."""
+
+    ensemble_size: int = _f(2, "E: number of ensemble members (independent critic networks)")
+    outputs: int = _f(1, "K: outputs per member: AQE heads H (Q-values), or TQC quantile atoms")
+    critic_hidden: list[int] = _f([256, 256], "hidden layer widths of each critic MLP (ReLU)")
+
+
+@dataclass
+class RuleConfig:
+    """The target rule (rules.py) and how the actor reads the critic."""
+
+    rule: str = _f(
+        "min_of_subset",
+        "target rule: min_of_subset (SAC/REDQ), mean_of_lowest (AQE/STQE), "
+        "truncated_quantiles (TQC/ACC-TQC)",
+        ("min_of_subset", "mean_of_lowest", "truncated_quantiles"),
+    )
+    subset_size: int = _f(2, "m: size of the random member subset whose min is the target")
+    drop: float = _f(
+        0.0,
+        "drop count: mean_of_lowest drops K pooled values; truncated_quantiles drops d per member "
+        "(total round_half_even(E*d)); with the calibrator this is only the start value unless "
+        "calib_init is set",
+    )
+    actor_reads: str = _f(
+        "mean",
+        "how the actor reads the critic: mean of all outputs, or min over members",
+        ("mean", "min"),
+    )
+
+
+@dataclass
+class CalibratorConfig:
+    """The ACC drop-count calibrator (ALGORITHMS.md §5, §6.2)."""
+
+    calibrate: bool = _f(False, "tune the drop count online from Monte-Carlo returns (ACC rule)")
+    calib_init: float | None = _f(
+        None,
+        "start value of the continuous drop knob; None: ceil(E*K/2) for mean_of_lowest, "
+        "the rule's drop for truncated_quantiles",
+    )
+    calib_max: float | None = _f(
+        None,
+        "upper clip of the knob; None: E*K-1 for mean_of_lowest, 0.2*K per member for "
+        "truncated_quantiles (ACC: 5 of 25 atoms)",
+    )
+    calib_lr: float = _f(0.1, "lambda: SGD step size on the knob")
+    calib_ema: float = _f(0.05, "EMA coefficient of the bias normaliser nu")
+    calib_interval: int = _f(1000, "minimum spacing between calibrations (see calib_interval_unit)")
+    calib_interval_unit: str = _f(
+        "grad_steps", "unit of calib_interval", ("grad_steps", "env_steps")
+    )
+    calib_start: int = _f(0, "no calibration before this env step (the warm-up always excluded)")
+    calib_window: int = _f(
+        5000,
+        "after each calibration keep at most this many recent pairs "
+        "(whole episodes, oldest dropped first)",
+    )
+    calib_q_estimator: str = _f(
+        "all",
+        "critic estimate for the bias: mean of all outputs, or mean of the kept (undropped) ones",
+        ("all", "kept"),
+    )
+    calib_include_warmup: bool = _f(False, "also use episodes that began in the random warm-up")
+
+
+@dataclass
+class OptimConfig:
+    """Optimisation (ALGORITHMS.md §1–3)."""
+
+    actor_hidden: list[int] = _f([256, 256], "hidden layer widths of the actor MLP (ReLU)")
+    lr: float = _f(3e-4, "Adam learning rate for critic, actor and temperature")
+    batch_size: int = _f(256, "minibatch size")
+    gamma: float = _f(0.99, "discount factor")
+    tau: float = _f(0.005, "Polyak coefficient of the target critic (after every critic step)")
+    utd: int = _f(1, "G: critic updates per environment step, each on a fresh minibatch")
+    init_alpha: float = _f(1.0, "initial entropy temperature (log alpha = log of this)")
+    target_entropy: float | None = _f(None, "target entropy; None: -dim(A)")
+    buffer_size: int = _f(1_000_000, "replay capacity in transitions")
+
+
+@dataclass
+class RunConfig:
+    """The training run: environment, schedule, logging."""
+
+    env: str = _f("Pendulum-v1", "Gymnasium environment id (bounded Box action space)")
+    steps: int = _f(20_000, "total environment steps")
+    seed: int = _f(0, "random seed (torch, numpy, environments)")
+    warmup: int = _f(5000, "uniform-random env steps before the policy acts; no updates before")
+    eval_every: int = _f(2000, "evaluate every this many env steps")
+    eval_episodes: int = _f(10, "deterministic evaluation episodes per evaluation")
+    probe_episodes: int = _f(
+        3, "stochastic rollouts per evaluation for the critic-bias probe (0 disables)"
+    )
+    log_every: int = _f(500, "write a train.csv row every this many env steps")
+    device: str = _f("auto", "torch device: auto (cuda if available), cpu, cuda, cuda:1, ...")
+    threads: int = _f(0, "torch CPU threads; 0 keeps torch's default")
+    plots: bool = _f(True, "write PNG plots into the run directory at the end")
+
+
+SECTIONS: dict[str, type] = {
+    "critic": CriticConfig,
+    "target": RuleConfig,
+    "calibrator": CalibratorConfig,
+    "optim": OptimConfig,
+    "run": RunConfig,
+}
+
+
+@dataclass
+class Config:
+    """The whole configuration of one run: a run is a pure function of this."""
+
+    algo: str = "custom"
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    target: RuleConfig = field(default_factory=RuleConfig)
+    calibrator: CalibratorConfig = field(default_factory=CalibratorConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Config:
+        cfg = cls(algo=d.get("algo", "custom"))
+        for name in SECTIONS:
+            if name in d:
+                apply_overrides(cfg, d[name])
+        return cfg
+
+    def field_names(self) -> dict[str, str]:
+        """Map each flat field name to its section."""
+        return field_sections()
+
+
+def field_sections() -> dict[str, str]:
+    """Flat field name -> section name (names are unique across sections)."""
+    out: dict[str, str] = {}
+    for sec, typ in SECTIONS.items():
+        for f in dataclasses.fields(typ):
+            out[f.name] = sec
+    return out
+
+
+def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
+    """Set fields by flat name (``utd``) or dotted name (``optim.utd``); unknown names raise."""
+    where = field_sections()
+    for key, value in overrides.items():
+        name = key.split(".", 1)[1] if "." in key else key
+        sec = where.get(name)
+        if sec is None or ("." in key and key.split(".", 1)[0] != sec):
+            close = [n for n in where if n.startswith(name[:3])]
+            hint = f" (did you mean {', '.join(close)}?)" if close else ""
+            raise StqeError(f"unknown config field '{key}'{hint}; `stqe train --help` lists all")
+        setattr(getattr(cfg, sec), name, value)
+    return cfg
+
+
+@dataclass(frozen=True)
+class Resolved:
+    """Values derived from the config and the environment."""
+
+    target_entropy: float
+    knob_init: float
+    knob_max: float
+    knob_scale: float
+
+
+def total_drop(cfg: Config, knob: float) -> int:
+    """The integer number of pooled target values dropped for a drop knob (round half to even).
+
+    mean_of_lowest: K = round(κ) (§6.2); truncated_quantiles: D = round(E·d) (§5).
+    """
+    scale = cfg.critic.ensemble_size if cfg.target.rule == "truncated_quantiles" else 1
+    return round(scale * knob)
+
+
+def resolve(cfg: Config, act_dim: int) -> Resolved:
+    """Check the config and fill the derived defaults; raise StqeError naming the bad field."""
+    c, t, k, o, r = cfg.critic, cfg.target, cfg.calibrator, cfg.optim, cfg.run
+    _positive(c.ensemble_size, "ensemble_size")
+    _positive(c.outputs, "outputs")
+    for name, hidden in (("critic_hidden", c.critic_hidden), ("actor_hidden", o.actor_hidden)):
+        if not hidden or any(int(h) < 1 for h in hidden):
+            raise StqeError(f"{name} must be a non-empty list of positive widths, got {hidden}")
+    for name in ("batch_size", "utd", "buffer_size"):
+        _positive(getattr(o, name), name)
+    _positive(r.steps, "steps", "the number of environment steps to train")
+    for name in ("eval_every", "eval_episodes", "log_every"):
+        _positive(getattr(r, name), name)
+    if r.warmup < 0 or r.probe_episodes < 0:
+        raise StqeError("warmup and probe_episodes must be >= 0")
+    if not 0.0 <= o.gamma <= 1.0:
+        raise StqeError(f"gamma must lie in [0, 1], got {o.gamma}")
+    if not 0.0 < o.tau <= 1.0:
+        raise StqeError(f"tau must lie in (0, 1], got {o.tau}")
+    if o.lr <= 0 or o.init_alpha <= 0:
+        raise StqeError("lr and init_alpha must be > 0")
+    if t.rule == "truncated_quantiles" and t.actor_reads != "mean":
+        raise StqeError(
+            "truncated_quantiles reads the actor value as the mean of all atoms; "
+            "set actor_reads=mean"
+        )
+    e, kk = c.ensemble_size, c.outputs
+    pooled = e * kk
+    if t.rule == "mean_of_lowest":
+        knob_max, knob_scale = float(pooled - 1), 1.0
+        knob_init = float(math.ceil(pooled / 2))
+    elif t.rule == "truncated_quantiles":
+        knob_max, knob_scale = 0.2 * kk, float(e)
+        knob_init = float(t.drop)
+    elif t.rule == "min_of_subset":
+        knob_max, knob_scale, knob_init = 0.0, 1.0, 0.0
+    else:
+        raise StqeError(
+            f"unknown rule '{t.rule}'; choose min_of_subset, mean_of_lowest or truncated_quantiles"
+        )
+    if k.calibrate:
+        if t.rule == "min_of_subset":
+            raise StqeError(
+                "the calibrator needs a rule with a drop count (mean_of_lowest or "
+                "truncated_quantiles), not min_of_subset"
+            )
+        if k.calib_max is not None:
+            knob_max = float(k.calib_max)
+        if k.calib_init is not None:
+            knob_init = float(k.calib_init)
+        if not 0.0 <= knob_init <= knob_max:
+            raise StqeError(f"calib_init {knob_init} must lie in [0, calib_max={knob_max}]")
+        if round(knob_scale * knob_max) > pooled - 1:
+            raise StqeError(f"calib_max {knob_max} would drop all {pooled} target values")
+        if k.calib_window < 1 or k.calib_interval < 0 or k.calib_lr < 0:
+            raise StqeError("calib_window must be >= 1, calib_interval and calib_lr >= 0")
+        if not 0.0 < k.calib_ema <= 1.0:
+            raise StqeError(f"calib_ema must lie in (0, 1], got {k.calib_ema}")
+        if k.calib_window >= o.buffer_size:
+            raise StqeError(
+                f"calib_window ({k.calib_window}) must be smaller than buffer_size "
+                f"({o.buffer_size}) so the calibration pairs are still stored"
+            )
+    te = -float(act_dim) if o.target_entropy is None else float(o.target_entropy)
+    return Resolved(te, knob_init, knob_max, knob_scale)
+
+
+def _positive(value: Any, name: str, what: str = "") -> None:
+    if not isinstance(value, (int, float)) or value < 1:
+        extra = f" ({what})" if what else ""
+        raise StqeError(f"{name} must be a positive integer{extra}, got {value!r}")

@@ -1,0 +1,119 @@
+"""Deterministic evaluation episodes and the critic-bias probe (ALGORITHMS.md §2).
+
+Bias probe (REDQ's metric): roll out episodes with the current *stochastic* policy on a separate
+env, compute per-pair MC returns, and compare the mean of all online critics at the visited
+(s, a). Two returns are reported:
+- ``soft``: REDQ's entropy-augmented return G_t = r_t + γ(G_{t+1} − α·log π(a_{t+1}|s_{t+1})) with
+  the agent's *current learned* α (REDQ's code used a fixed 0.2; §2 pitfall 4);
+- ``plain``: the discounted return without entropy, the quantity the ACC calibrator uses.
+Normalised bias = bias / max(|mean return|, 10); std is the population std (np.std).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from stqe.agent import Agent
+from stqe.calibration import discounted_returns
+
+
+@dataclass
+class EvalResult:
+    mean: float
+    std: float
+    min: float
+    max: float
+    length: float
+
+
+def evaluate(agent: Agent, env: gym.Env, episodes: int, seed: int | None = None) -> EvalResult:
+    """Mean undiscounted return of deterministic episodes (tanh(μ), §1 pitfall 5)."""
+    returns, lengths = [], []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=None if seed is None else seed + ep)
+        done, ret, n = False, 0.0, 0
+        while not done:
+            obs, r, term, trunc, _ = env.step(agent.act(obs, deterministic=True))
+            ret, n, done = ret + float(r), n + 1, bool(term or trunc)
+        returns.append(ret)
+        lengths.append(n)
+    a = np.asarray(returns)
+    return EvalResult(
+        float(a.mean()), float(a.std()), float(a.min()), float(a.max()), float(np.mean(lengths))
+    )
+
+
+@dataclass
+class BiasResult:
+    bias_mean: float  # normalised mean bias, soft return
+    bias_std: float
+    bias_mean_plain: float  # normalised mean bias, plain discounted return
+    bias_std_plain: float
+    q_mean: float
+    return_mean: float  # soft
+    pairs: int
+
+
+def _soft_returns(
+    rewards: np.ndarray, next_logp: np.ndarray, gamma: float, alpha: float
+) -> np.ndarray:
+    """G_{T−1} = r_{T−1};  G_t = r_t + γ(G_{t+1} − α·log π(a_{t+1}|s_{t+1})) (REDQ bias_utils)."""
+    out = np.empty(len(rewards))
+    acc = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        acc = (
+            rewards[t]
+            if t == len(rewards) - 1
+            else rewards[t] + gamma * (acc - alpha * next_logp[t + 1])
+        )
+        out[t] = acc
+    return out
+
+
+@torch.no_grad()
+def bias_probe(
+    agent: Agent,
+    env: gym.Env,
+    episodes: int,
+    seed: int | None = None,
+    max_pairs_per_episode: int = 1000,
+) -> BiasResult:
+    """REDQ-style critic-bias probe on fresh stochastic rollouts."""
+    gamma, alpha = agent.cfg.optim.gamma, float(agent.alpha)
+    obs_all, act_all, soft_all, plain_all = [], [], [], []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=None if seed is None else seed + ep)
+        done = False
+        o_l, a_l, r_l, lp_l = [], [], [], []
+        while not done and len(r_l) < max_pairs_per_episode:
+            x = torch.as_tensor(np.asarray(obs, np.float32), device=agent.device)[None]
+            a, logp = agent.actor.sample(x)
+            a_np = a[0].cpu().numpy()
+            next_obs, r, term, trunc, _ = env.step(a_np)
+            o_l.append(np.asarray(obs, np.float32))
+            a_l.append(a_np)
+            r_l.append(float(r))
+            lp_l.append(float(logp))
+            obs, done = next_obs, bool(term or trunc)
+        rew = np.asarray(r_l)
+        soft_all.append(_soft_returns(rew, np.asarray(lp_l), gamma, alpha))
+        plain_all.append(discounted_returns(rew, gamma))
+        obs_all.extend(o_l)
+        act_all.extend(a_l)
+    obs_t = torch.as_tensor(np.stack(obs_all), device=agent.device)
+    act_t = torch.as_tensor(np.stack(act_all), device=agent.device)
+    q = agent.q_estimate(obs_t, act_t, "all").cpu().numpy().astype(np.float64)
+    soft, plain = np.concatenate(soft_all), np.concatenate(plain_all)
+
+    def norm(ret: np.ndarray) -> tuple[float, float]:
+        scale = max(abs(float(ret.mean())), 10.0)
+        b = q - ret
+        return float(b.mean() / scale), float(b.std() / scale)
+
+    sm, ss = norm(soft)
+    pm, ps = norm(plain)
+    return BiasResult(sm, ss, pm, ps, float(q.mean()), float(soft.mean()), len(q))

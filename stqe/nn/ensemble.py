@@ -1,0 +1,96 @@
+"""Vectorized critic ensemble: weights stored as (E, in, out), one batched matmul per layer.
+
+DESIGN.md "Performance principles": the ensemble is one set of batched weights, never a Python
+list of modules; one optimiser covers all members; the target copy is owned by the same module.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+class EnsembleLinear(nn.Module):
+    """E independent affine maps ``x_e @ W_e + b_e`` computed with one ``baddbmm``.
+
+    Each member is initialised like ``torch.nn.Linear`` (uniform in ±1/sqrt(in)) from its own
+    slice, so member e of an ensemble equals an ``nn.Linear`` with weight ``W_e.T``.
+    """
+
+    def __init__(self, members: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.members, self.in_features, self.out_features = members, in_features, out_features
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features))
+        bound = 1.0 / math.sqrt(in_features)
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: Tensor, members: Tensor | None = None) -> Tensor:
+        """x: (E', B, in) or (B, in) shared by all members -> (E', B, out).
+
+        ``members`` (a long tensor of member indices) restricts the pass to a subset, E' = len.
+        """
+        w, b = self.weight, self.bias
+        if members is not None:
+            w, b = w.index_select(0, members), b.index_select(0, members)
+        if x.dim() == 2:
+            # Shared input: one (B, in) @ (in, E'·out) GEMM instead of E' small ones.
+            e = w.shape[0]
+            # w: (E', in, out) -> (in, E'·out); y: (B, E'·out) -> (E', B, out)
+            y = x @ w.permute(1, 0, 2).reshape(self.in_features, e * self.out_features)
+            return y.view(x.shape[0], e, self.out_features).transpose(0, 1) + b
+        # x: (E', B, in), w: (E', in, out), b: (E', 1, out) -> (E', B, out)
+        return torch.baddbmm(b, x, w)
+
+
+class EnsembleMLP(nn.Module):
+    """E independent ReLU MLPs in lock-step: (B, in) -> (E, B, out)."""
+
+    def __init__(self, members: int, in_features: int, hidden: list[int], out_features: int):
+        super().__init__()
+        sizes = [in_features, *hidden, out_features]
+        self.layers = nn.ModuleList(
+            EnsembleLinear(members, a, b) for a, b in itertools.pairwise(sizes)
+        )
+
+    def forward(self, x: Tensor, members: Tensor | None = None) -> Tensor:
+        for i, layer in enumerate(self.layers):
+            x = layer(x, members)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x
+
+
+class EnsembleCritic(nn.Module):
+    """Q-ensemble with its target copy: online(s, a) and target(s, a) -> (E, B, K)."""
+
+    def __init__(
+        self, obs_dim: int, act_dim: int, members: int, outputs: int, hidden: list[int]
+    ) -> None:
+        super().__init__()
+        self.members, self.outputs = members, outputs
+        self.online = EnsembleMLP(members, obs_dim + act_dim, hidden, outputs)
+        self.target = copy.deepcopy(self.online)
+        self.target.requires_grad_(False)
+
+    def forward(self, obs: Tensor, act: Tensor, members: Tensor | None = None) -> Tensor:
+        """Online values (E', B, K)."""
+        return self.online(torch.cat([obs, act], dim=-1), members)
+
+    @torch.no_grad()
+    def target_values(self, obs: Tensor, act: Tensor, members: Tensor | None = None) -> Tensor:
+        """Target-network values (E', B, K), no graph."""
+        return self.target(torch.cat([obs, act], dim=-1), members)
+
+    def online_parameters(self) -> list[nn.Parameter]:
+        return list(self.online.parameters())
+
+    @torch.no_grad()
+    def polyak_update(self, tau: float) -> None:
+        """target ← (1 − τ)·target + τ·online, as one fused foreach op over all tensors."""
+        torch._foreach_lerp_(list(self.target.parameters()), list(self.online.parameters()), tau)

@@ -1,0 +1,99 @@
+"""The six algorithms as named presets of one agent (sources: ALGORITHMS.md sections cited).
+
+A preset is a set of config overrides; per-environment overrides follow and user overrides last.
+Shared by all: 2×256 ReLU MLPs, Adam 3e-4, batch 256, γ 0.99, τ 0.005, replay 1e6, learned α
+from 1.0 with target entropy −dim(A), 5000 uniform-random warm-up steps (the seed's protocol;
+official TQC/ACC act with the untrained policy instead, §4 and §9.6 — a stated deviation).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from stqe.config import Config, apply_overrides
+from stqe.errors import StqeError
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # §1: SAC, two critics, clipped double-Q (min) in the target and in the actor.
+    "sac": dict(ensemble_size=2, rule="min_of_subset", subset_size=2, actor_reads="min", utd=1),
+    # §2, REDQ train_redq_sac.py defaults: N=10, M=2, G=20, actor on the ensemble mean.
+    "redq": dict(ensemble_size=10, rule="min_of_subset", subset_size=2, actor_reads="mean", utd=20),
+    # §3: AQE as the seed's baseline: 10 single-head nets, drop the 3 highest, G=5 (RL-X).
+    "aqe": dict(
+        ensemble_size=10, outputs=1, rule="mean_of_lowest", drop=3, actor_reads="mean", utd=5
+    ),
+    # §6.2-6.3: STQE = AQE + ACC calibrator; κ₀ = ⌈N/2⌉ = 5, κ ∈ [0, N−1], λ 0.1, EMA 0.05,
+    # every ≥1000 gradient steps at an episode end from the end of warm-up, window 5000 pairs.
+    "stqe": dict(
+        ensemble_size=10,
+        outputs=1,
+        rule="mean_of_lowest",
+        drop=5,
+        actor_reads="mean",
+        utd=5,
+        calibrate=True,
+        calib_interval=1000,
+        calib_interval_unit="grad_steps",
+        calib_start=0,
+        calib_window=5000,
+    ),
+    # §4, official TQC main.py: 5 nets × 25 atoms, 2 dropped per net, 3×512 critics, G=1.
+    "tqc": dict(
+        ensemble_size=5,
+        outputs=25,
+        rule="truncated_quantiles",
+        drop=2,
+        critic_hidden=[512, 512, 512],
+        actor_reads="mean",
+        utd=1,
+    ),
+    # §5, ACC main.py: d continuous in [0, 5] per net from 2.5 (12 of 125 atoms dropped), β
+    # updates from 25 000 env steps every ≥1000 env steps, window 5000 pairs.
+    "acc-tqc": dict(
+        ensemble_size=5,
+        outputs=25,
+        rule="truncated_quantiles",
+        drop=2.5,
+        critic_hidden=[512, 512, 512],
+        actor_reads="mean",
+        utd=1,
+        calibrate=True,
+        calib_max=5.0,
+        calib_interval=1000,
+        calib_interval_unit="env_steps",
+        calib_start=25_000,
+        calib_window=5000,
+    ),
+}
+
+ALIASES = {"acc_tqc": "acc-tqc", "acctqc": "acc-tqc"}
+
+# Per-environment overrides (applied after the preset, before the user's).
+ENV_OVERRIDES: dict[tuple[str, str], dict[str, Any]] = {
+    # Pendulum is a 3-d task: 2×256 critics suffice and are ~6× cheaper than 3×512 (allowed by
+    # the TQC issue, stated here and in docs/algorithms/tqc.md).
+    ("tqc", "Pendulum-v1"): dict(critic_hidden=[256, 256]),
+    # Pendulum runs are 20k steps long, so ACC's 25k start would never fire; calibrate from the
+    # end of the 5000-step warm-up as STQE does (stated deviation from ACC's default).
+    ("acc-tqc", "Pendulum-v1"): dict(critic_hidden=[256, 256], calib_start=5000),
+}
+
+
+def canonical(algo: str) -> str:
+    name = ALIASES.get(algo.lower(), algo.lower())
+    if name not in PRESETS:
+        raise StqeError(f"unknown algorithm '{algo}'; choose one of {', '.join(PRESETS)}")
+    return name
+
+
+def make_config(algo: str, env: str | None = None, **overrides: Any) -> Config:
+    """Config for ``algo`` on ``env`` (id) with user overrides by field name."""
+    name = canonical(algo)
+    env = overrides.pop("env", env)
+    cfg = Config(algo=name)
+    apply_overrides(cfg, PRESETS[name])
+    if env is not None:
+        cfg.run.env = env
+        apply_overrides(cfg, ENV_OVERRIDES.get((name, env), {}))
+    apply_overrides(cfg, overrides)
+    return cfg
