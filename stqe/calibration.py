@@ -47,12 +47,14 @@ class ReturnTracker:
         self._rewards: list[float] = []
         self._start: int | None = None
         self._start_in_warmup = False
+        self._newest = 0  # global count of transitions observed (= the buffer's total)
 
     def observe(self, transition: int, reward: float, in_warmup: bool) -> None:
         """Record one step; ``transition`` is the buffer's global count of this transition."""
         if self._start is None:
             self._start, self._start_in_warmup = transition, in_warmup
         self._rewards.append(float(reward))
+        self._newest = max(self._newest, transition + 1)
 
     def end_episode(self) -> None:
         """Close the running episode (terminal or time-limit cut) and store its returns."""
@@ -66,13 +68,17 @@ class ReturnTracker:
         return sum(len(e.returns) for e in self.episodes)
 
     def pairs(self, capacity: int) -> tuple[np.ndarray, np.ndarray]:
-        """Ring-buffer indices of every tracked pair and their MC returns (oldest first)."""
+        """Ring-buffer indices of the tracked pairs and their MC returns (oldest first).
+
+        Pairs the ring has overwritten since they were stored (more than ``capacity``
+        transitions observed after them) are left out: their indices would point at newer
+        transitions. ``prune`` then drops such episodes for good."""
         if not self.episodes:
             return np.zeros(0, np.int64), np.zeros(0)
-        idx = np.concatenate(
-            [(e.start + np.arange(len(e.returns))) % capacity for e in self.episodes]
-        )
-        return idx, np.concatenate([e.returns for e in self.episodes])
+        glob = np.concatenate([e.start + np.arange(len(e.returns)) for e in self.episodes])
+        returns = np.concatenate([e.returns for e in self.episodes])
+        keep = glob >= self._newest - capacity
+        return glob[keep] % capacity, returns[keep]
 
     def prune(self, window: int, newest: int, capacity: int) -> None:
         """Drop whole episodes, oldest first, until at most ``window`` pairs remain; also drop
@@ -87,12 +93,17 @@ class ReturnTracker:
             "rewards": list(self._rewards),
             "start": self._start,
             "start_in_warmup": self._start_in_warmup,
+            "newest": self._newest,
         }
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
         self.episodes = deque(Episode(a, np.asarray(b)) for a, b in s["episodes"])
         self._rewards, self._start = list(s["rewards"]), s["start"]
         self._start_in_warmup = s["start_in_warmup"]
+        ends = [e.start + len(e.returns) for e in self.episodes]
+        if self._start is not None:
+            ends.append(self._start + len(self._rewards))
+        self._newest = int(s.get("newest", max(ends, default=0)))
 
 
 @dataclass

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
@@ -26,24 +28,84 @@ def quantile_fractions(n: int, device: torch.device | None = None) -> Tensor:
     return (torch.arange(n, device=device, dtype=torch.float32) + 0.5) / n
 
 
+class _QuantileHuber(torch.autograd.Function):
+    """Exact κ = 1 quantile Huber loss in O(E·B·M·log J) instead of O(E·B·M·J).
+
+    For one current atom θ and the sorted targets y_1 ≤ … ≤ y_J of its sample, δ_j = y_j − θ
+    falls into four contiguous ranges of j: δ < −1 (linear, weight 1 − τ), −1 ≤ δ < 0
+    (quadratic, 1 − τ), 0 ≤ δ ≤ 1 (quadratic, τ), δ > 1 (linear, τ). The ranges are found by
+    binary search and each range's Σ w·Huber(δ) and Σ w·Huber'(δ) follow from prefix sums of
+    y and y² (float64, centred per sample to avoid cancellation). Same value and gradient as the
+    pairwise form (``quantile_huber_loss_reference``), which is what the tests check.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, current: Tensor, target: Tensor, tau: Tensor) -> Tensor:
+        e, b, m = current.shape
+        j = target.shape[1]
+        y = target.detach().to(torch.float64).sort(dim=1).values  # (B, J) ascending
+        centre = y.mean(dim=1, keepdim=True)  # (B, 1)
+        y = y - centre
+        theta = current.detach().to(torch.float64).permute(1, 0, 2).reshape(b, e * m) - centre
+        zero = y.new_zeros(b, 1)
+        s1 = torch.cat([zero, y.cumsum(1)], dim=1)  # (B, J+1) prefix Σ y
+        s2 = torch.cat([zero, y.pow(2).cumsum(1)], dim=1)  # (B, J+1) prefix Σ y²
+        ys = y.contiguous()
+        k1 = torch.searchsorted(ys, theta - 1.0, side="left")  # #{δ < −1}, (B, E·M)
+        k2 = torch.searchsorted(ys, theta, side="left")  # #{δ < 0}
+        k3 = torch.searchsorted(ys, theta + 1.0, side="right")  # #{δ ≤ 1}
+        kj = torch.full_like(k1, j)
+        kz = torch.zeros_like(k1)
+
+        def rng(s: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+            return s.gather(1, hi) - s.gather(1, lo)
+
+        n1, n2, n3, n4 = (k1 - kz).double(), (k2 - k1).double(), (k3 - k2).double(), (
+            kj - k3).double()
+        y1, y2, y3, y4 = rng(s1, kz, k1), rng(s1, k1, k2), rng(s1, k2, k3), rng(s1, k3, kj)
+        q2, q3 = rng(s2, k1, k2), rng(s2, k2, k3)
+        # τ per pooled column: column e·M + m has τ_m; (E·M,) -> (1, E·M)
+        t = tau.to(torch.float64).repeat(e)[None, :]
+        u = 1.0 - t
+        th2 = theta.pow(2)
+        loss = (u * (theta * n1 - y1 - 0.5 * n1)  # δ < −1: |δ| − ½
+                + u * 0.5 * (q2 - 2 * theta * y2 + n2 * th2)  # −1 ≤ δ < 0: ½δ²
+                + t * 0.5 * (q3 - 2 * theta * y3 + n3 * th2)  # 0 ≤ δ ≤ 1: ½δ²
+                + t * (y4 - theta * n4 - 0.5 * n4))  # δ > 1: δ − ½
+        # d/dθ Σ_j w·Huber(y_j − θ) = −Σ_j w·clip(y_j − θ, −1, 1)
+        grad = u * n1 + u * (theta * n2 - y2) + t * (theta * n3 - y3) - t * n4
+        total = e * b * m * j
+        grad = (grad / total).view(b, e, m).permute(1, 0, 2).to(current.dtype)
+        ctx.save_for_backward(grad.contiguous())
+        return (loss.sum() / total).to(current.dtype)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None, None]:
+        (g,) = ctx.saved_tensors
+        return g * grad, None, None
+
+
 def quantile_huber_loss(current: Tensor, target: Tensor) -> Tensor:
     """Quantile Huber loss with κ = 1 (§4; the official TQC normalisation: a plain mean).
 
-    current: (E, B, M) online atoms; target: (B, J) kept target atoms (detached).
-    L = mean over (E, B, M, J) of |τ_m − 1[δ < 0]| · Huber(δ), δ = target − current.
+    current: (E, B, M) online atoms; target: (B, J) kept target atoms (treated as constants).
+    L = mean over (E, B, M, J) of |τ_m − 1[δ < 0]| · Huber(δ), δ = target − current,
+    τ_m = (2m − 1)/(2M).
     """
     if current.dim() != 3:
         raise ValueError(f"current atoms must have shape (E, B, M), got {tuple(current.shape)}")
     if target.dim() != 2 or target.shape[0] != current.shape[1]:
-        raise ValueError(
-            f"target atoms must have shape (B, J) with B = {current.shape[1]}, "
-            f"got {tuple(target.shape)}"
-        )
-    tau = quantile_fractions(current.shape[2], current.device)
-    # target (B, J) -> (1, B, 1, J); current (E, B, M) -> (E, B, M, 1); δ: (E, B, M, J)
-    delta = target[None, :, None, :] - current[..., None]
+        raise ValueError(f"target atoms must have shape (B, J) with B = {current.shape[1]}, "
+                         f"got {tuple(target.shape)}")
+    tau = quantile_fractions(current.shape[2], current.device).to(current.dtype)
+    return _QuantileHuber.apply(current, target, tau)
+
+
+def quantile_huber_loss_reference(current: Tensor, target: Tensor) -> Tensor:
+    """The same loss written op by op (autograd); the fused version is tested against it."""
+    tau = quantile_fractions(current.shape[2], current.device).to(current.dtype)
+    delta = target.detach()[None, :, None, :] - current[..., None]
     abs_delta = delta.abs()
     huber = torch.where(abs_delta <= 1.0, 0.5 * delta.pow(2), abs_delta - 0.5)
-    # τ (M,) -> (1, 1, M, 1); indicator on the detached δ
     weight = (tau[None, None, :, None] - (delta.detach() < 0).to(delta.dtype)).abs()
     return (weight * huber).mean()

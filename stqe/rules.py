@@ -41,9 +41,11 @@ class MinOfSubset:
     loss: Callable[[Tensor, Tensor], Tensor] = staticmethod(ensemble_mse)
 
     def __init__(self, members: int, subset_size: int, actor_reads: str = "mean") -> None:
-        if not 1 <= subset_size <= members:
-            raise StqeError(f"subset_size m={subset_size} must satisfy 1 <= m <= E={members}")
-        self.members, self.m, self.actor_reads = members, subset_size, actor_reads
+        if int(subset_size) != subset_size or not 1 <= subset_size <= members:
+            raise StqeError(
+                f"subset_size m={subset_size} must satisfy 1 <= m <= E={members} and be an integer"
+            )
+        self.members, self.m, self.actor_reads = members, int(subset_size), actor_reads
         _actor_read(torch.zeros(1, 1, 1), actor_reads)
 
     def select_members(self, generator: torch.Generator, device: torch.device) -> Tensor | None:

@@ -25,6 +25,7 @@ from stqe.errors import StqeError
 from stqe.evaluation import bias_probe, evaluate
 from stqe.logger import RunLogger
 from stqe.replay import ReplayBuffer
+from stqe.runtime import tune_malloc
 
 EVAL_SEED_OFFSET, PROBE_SEED_OFFSET = 100_000, 200_000
 
@@ -77,6 +78,8 @@ class Trainer:
         if r.threads > 0:
             torch.set_num_threads(r.threads)
         self.device = resolve_device(r.device)
+        if self.device.type == "cpu":
+            tune_malloc()
         seed_everything(r.seed)
         spec = r.env if env is None else env
         self.env = make_env(spec)

@@ -39,11 +39,8 @@ class EnsembleLinear(nn.Module):
         if members is not None:
             w, b = w.index_select(0, members), b.index_select(0, members)
         if x.dim() == 2:
-            # Shared input: one (B, in) @ (in, E'·out) GEMM instead of E' small ones.
-            e = w.shape[0]
-            # w: (E', in, out) -> (in, E'·out); y: (B, E'·out) -> (E', B, out)
-            y = x @ w.permute(1, 0, 2).reshape(self.in_features, e * self.out_features)
-            return y.view(x.shape[0], e, self.out_features).transpose(0, 1) + b
+            # Shared input (B, in): broadcast as a stride-0 view, no copy -> (E', B, in)
+            x = x.expand(w.shape[0], *x.shape)
         # x: (E', B, in), w: (E', in, out), b: (E', 1, out) -> (E', B, out)
         return torch.baddbmm(b, x, w)
 
@@ -62,7 +59,7 @@ class EnsembleMLP(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x, members)
             if i < len(self.layers) - 1:
-                x = torch.relu(x)
+                x = x.relu_()  # in place: baddbmm's backward does not need its output
         return x
 
 

@@ -1,0 +1,147 @@
+"""Learning-quality benchmark: presets on Pendulum-v1 over several seeds (not a CI test).
+
+Each (algorithm, seed) is one ``stqe train`` run in its own process, so this measures exactly
+what a user gets from the CLI. Results go to ``benchmarks/results/learning_<tag>.{json,md}``
+and the run directories (CSV logs, plots) to ``benchmarks/runs/<tag>/``.
+
+    python benchmarks/learning.py --algos sac redq aqe --steps 10000 --target -250 --tag core
+    python benchmarks/learning.py --algos stqe --steps 20000 --target -200 --tag stqe
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+
+def run_one(
+    algo: str, seed: int, steps: int, out: Path, threads: int, extra: list[str]
+) -> dict[str, object]:
+    name = f"{algo}_s{seed}"
+    run_dir = out / name
+    cmd = [
+        sys.executable,
+        "-m",
+        "stqe",
+        "train",
+        "--algo",
+        algo,
+        "--env",
+        "Pendulum-v1",
+        "--steps",
+        str(steps),
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+        "--name",
+        name,
+        "--threads",
+        str(threads),
+        "--device",
+        "cpu",
+        "--no-progress",
+        *extra,
+    ]
+    t0 = time.perf_counter()
+    log = out / f"{name}.log"
+    with open(log, "w") as fh:
+        proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False)
+    wall = time.perf_counter() - t0
+    rows: list[dict[str, str]] = []
+    if proc.returncode == 0:
+        with open(run_dir / "eval.csv", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    final = float(rows[-1]["return_mean"]) if rows else float("nan")
+    return {
+        "algo": algo,
+        "seed": seed,
+        "returncode": proc.returncode,
+        "wall_s": round(wall, 1),
+        "final_step": int(rows[-1]["env_step"]) if rows else 0,
+        "final_return": final,
+        "curve": [(int(r["env_step"]), float(r["return_mean"])) for r in rows],
+        "command": " ".join(cmd[1:]),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--algos", nargs="+", required=True)
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--target", type=float, required=True, help="mean final return to reach")
+    p.add_argument("--tag", required=True)
+    p.add_argument("--jobs", type=int, default=2, help="runs in parallel")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    p.add_argument("extra", nargs=argparse.REMAINDER, help="-- then extra stqe train flags")
+    a = p.parse_args()
+    extra = a.extra[1:] if a.extra[:1] == ["--"] else a.extra
+    out = HERE / "runs" / a.tag
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(algo, s) for algo in a.algos for s in a.seeds]
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(a.jobs) as pool:
+        results = list(
+            pool.map(lambda j: run_one(j[0], j[1], a.steps, out, a.threads, extra), jobs)
+        )
+    summary = {}
+    for algo in a.algos:
+        finals = np.array([r["final_return"] for r in results if r["algo"] == algo])
+        summary[algo] = {
+            "mean": float(np.mean(finals)),
+            "std": float(np.std(finals)),
+            "per_seed": finals.tolist(),
+            "meets_target": bool(np.mean(finals) >= a.target),
+        }
+    doc = {
+        "env": "Pendulum-v1",
+        "steps": a.steps,
+        "seeds": a.seeds,
+        "target": a.target,
+        "protocol": "eval every 2000 env steps, 10 deterministic episodes, separate env",
+        "machine": f"{os.cpu_count()} CPUs, torch threads per run {a.threads}, "
+        f"{a.jobs} runs in parallel",
+        "total_wall_s": round(time.perf_counter() - t0, 1),
+        "command": "python benchmarks/learning.py " + " ".join(sys.argv[1:]),
+        "summary": summary,
+        "runs": results,
+    }
+    res = HERE / "results"
+    res.mkdir(exist_ok=True)
+    (res / f"learning_{a.tag}.json").write_text(json.dumps(doc, indent=2))
+    lines = [
+        f"# Learning benchmark `{a.tag}`: Pendulum-v1, {a.steps} env steps, seeds {a.seeds}",
+        "",
+        f"Command: `{doc['command']}`",
+        "",
+        f"Protocol: {doc['protocol']}; final = evaluation at step {a.steps}. "
+        f"Target: mean final return >= {a.target}.",
+        "",
+        "| algo | mean ± std (final) | per seed | target met | wall s per run |",
+        "|---|---|---|---|---|",
+    ]
+    for algo, s in summary.items():
+        walls = [r["wall_s"] for r in results if r["algo"] == algo]
+        per = ", ".join(f"{v:.1f}" for v in s["per_seed"])
+        lines.append(
+            f"| {algo} | {s['mean']:.1f} ± {s['std']:.1f} | {per} | "
+            f"{'yes' if s['meets_target'] else 'NO'} | {np.median(walls):.0f} |"
+        )
+    (res / f"learning_{a.tag}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
