@@ -46,7 +46,8 @@ class _QuantileHuber(torch.autograd.Function):
         y = target.detach().to(torch.float64).sort(dim=1).values  # (B, J) ascending
         centre = y.mean(dim=1, keepdim=True)  # (B, 1)
         y = y - centre
-        theta = current.detach().to(torch.float64).permute(1, 0, 2).reshape(b, e * m) - centre
+        theta = (current.detach().to(torch.float64).permute(1, 0, 2).reshape(b, e * m) - centre
+                 ).contiguous()
         zero = y.new_zeros(b, 1)
         s1 = torch.cat([zero, y.cumsum(1)], dim=1)  # (B, J+1) prefix Σ y
         s2 = torch.cat([zero, y.pow(2).cumsum(1)], dim=1)  # (B, J+1) prefix Σ y²

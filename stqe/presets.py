@@ -94,6 +94,6 @@ def make_config(algo: str, env: str | None = None, **overrides: Any) -> Config:
     apply_overrides(cfg, PRESETS[name])
     if env is not None:
         cfg.run.env = env
-        apply_overrides(cfg, ENV_OVERRIDES.get((name, env), {}))
+    apply_overrides(cfg, ENV_OVERRIDES.get((name, cfg.run.env), {}))
     apply_overrides(cfg, overrides)
     return cfg
