@@ -46,8 +46,9 @@ class _QuantileHuber(torch.autograd.Function):
         y = target.detach().to(torch.float64).sort(dim=1).values  # (B, J) ascending
         centre = y.mean(dim=1, keepdim=True)  # (B, 1)
         y = y - centre
-        theta = (current.detach().to(torch.float64).permute(1, 0, 2).reshape(b, e * m) - centre
-                 ).contiguous()
+        theta = (
+            current.detach().to(torch.float64).permute(1, 0, 2).reshape(b, e * m) - centre
+        ).contiguous()
         zero = y.new_zeros(b, 1)
         s1 = torch.cat([zero, y.cumsum(1)], dim=1)  # (B, J+1) prefix Σ y
         s2 = torch.cat([zero, y.pow(2).cumsum(1)], dim=1)  # (B, J+1) prefix Σ y²
@@ -61,18 +62,24 @@ class _QuantileHuber(torch.autograd.Function):
         def rng(s: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
             return s.gather(1, hi) - s.gather(1, lo)
 
-        n1, n2, n3, n4 = (k1 - kz).double(), (k2 - k1).double(), (k3 - k2).double(), (
-            kj - k3).double()
+        n1, n2, n3, n4 = (
+            (k1 - kz).double(),
+            (k2 - k1).double(),
+            (k3 - k2).double(),
+            (kj - k3).double(),
+        )
         y1, y2, y3, y4 = rng(s1, kz, k1), rng(s1, k1, k2), rng(s1, k2, k3), rng(s1, k3, kj)
         q2, q3 = rng(s2, k1, k2), rng(s2, k2, k3)
         # τ per pooled column: column e·M + m has τ_m; (E·M,) -> (1, E·M)
         t = tau.to(torch.float64).repeat(e)[None, :]
         u = 1.0 - t
         th2 = theta.pow(2)
-        loss = (u * (theta * n1 - y1 - 0.5 * n1)  # δ < −1: |δ| − ½
-                + u * 0.5 * (q2 - 2 * theta * y2 + n2 * th2)  # −1 ≤ δ < 0: ½δ²
-                + t * 0.5 * (q3 - 2 * theta * y3 + n3 * th2)  # 0 ≤ δ ≤ 1: ½δ²
-                + t * (y4 - theta * n4 - 0.5 * n4))  # δ > 1: δ − ½
+        loss = (
+            u * (theta * n1 - y1 - 0.5 * n1)  # δ < −1: |δ| − ½
+            + u * 0.5 * (q2 - 2 * theta * y2 + n2 * th2)  # −1 ≤ δ < 0: ½δ²
+            + t * 0.5 * (q3 - 2 * theta * y3 + n3 * th2)  # 0 ≤ δ ≤ 1: ½δ²
+            + t * (y4 - theta * n4 - 0.5 * n4)
+        )  # δ > 1: δ − ½
         # d/dθ Σ_j w·Huber(y_j − θ) = −Σ_j w·clip(y_j − θ, −1, 1)
         grad = u * n1 + u * (theta * n2 - y2) + t * (theta * n3 - y3) - t * n4
         total = e * b * m * j
@@ -96,8 +103,10 @@ def quantile_huber_loss(current: Tensor, target: Tensor) -> Tensor:
     if current.dim() != 3:
         raise ValueError(f"current atoms must have shape (E, B, M), got {tuple(current.shape)}")
     if target.dim() != 2 or target.shape[0] != current.shape[1]:
-        raise ValueError(f"target atoms must have shape (B, J) with B = {current.shape[1]}, "
-                         f"got {tuple(target.shape)}")
+        raise ValueError(
+            f"target atoms must have shape (B, J) with B = {current.shape[1]}, "
+            f"got {tuple(target.shape)}"
+        )
     tau = quantile_fractions(current.shape[2], current.device).to(current.dtype)
     return _QuantileHuber.apply(current, target, tau)
 

@@ -28,7 +28,8 @@ def tune_malloc(threshold: int = 1 << 30) -> bool:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, threshold)) and bool(
-            libc.mallopt(_M_TRIM_THRESHOLD, threshold))
+            libc.mallopt(_M_TRIM_THRESHOLD, threshold)
+        )
     except (OSError, AttributeError):  # not glibc (musl, ...): nothing to tune
         return False
     _done = ok

@@ -11,8 +11,18 @@ pytest.importorskip("mujoco", reason="MuJoCo tasks need `pip install 'stqe[mujoc
 
 from stqe import STQE, TQC
 
-SMALL = dict(warmup=100, batch_size=32, critic_hidden=[32, 32], actor_hidden=[32, 32], utd=1,
-             eval_every=200, eval_episodes=1, probe_episodes=1, log_every=100, device="cpu")
+SMALL = dict(
+    warmup=100,
+    batch_size=32,
+    critic_hidden=[32, 32],
+    actor_hidden=[32, 32],
+    utd=1,
+    eval_every=200,
+    eval_episodes=1,
+    probe_episodes=1,
+    log_every=100,
+    device="cpu",
+)
 
 
 @pytest.mark.parametrize("cls", [STQE, TQC])
@@ -25,8 +35,9 @@ def test_mujoco_v5_short_run(cls, tmp_path):
     with open(tmp_path / "run" / "eval.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [int(r["env_step"]) for r in rows] == [200, 400]
-    assert all(math.isfinite(float(r["return_mean"])) and float(r["return_mean"]) > 0
-               for r in rows)  # InvertedPendulum pays +1 per step alive
+    assert all(
+        math.isfinite(float(r["return_mean"])) and float(r["return_mean"]) > 0 for r in rows
+    )  # InvertedPendulum pays +1 per step alive
     obs, _ = model.trainer.eval_env.reset(seed=0)
     action, state = model.predict(obs)
     assert state is None and action.shape == (1,) and -3.0 <= float(action[0]) <= 3.0
