@@ -263,9 +263,10 @@ def test_ensemble_atoms_equal_independent_linear_mlps() -> None:
 
 
 def test_tqc_preset() -> None:
-    for env in (None, "HalfCheetah-v5"):
-        cfg = make_config("tqc", env)
-        assert cfg.critic.critic_hidden == [512, 512, 512]
+    assert make_config("tqc", "HalfCheetah-v5").critic.critic_hidden == [512, 512, 512]
+    # No env given: the config's env is the default Pendulum-v1, so its override applies too.
+    default = make_config("tqc")
+    assert default.run.env == "Pendulum-v1" and default.critic.critic_hidden == [256, 256]
     cfg = make_config("tqc", "Pendulum-v1")
     assert (cfg.critic.ensemble_size, cfg.critic.outputs) == (5, 25)
     assert cfg.target.rule == "truncated_quantiles" and cfg.target.drop == 2
