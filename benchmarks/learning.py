@@ -76,6 +76,28 @@ def run_one(
     }
 
 
+def read_run(algo: str, seed: int, steps: int, out: Path) -> dict[str, object] | None:
+    """Result of a finished run directory (None if it did not reach ``steps``)."""
+    run_dir = out / f"{algo}_s{seed}"
+    if not (run_dir / "eval.csv").exists():
+        return None
+    with open(run_dir / "eval.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows or int(rows[-1]["env_step"]) < steps:
+        return None
+    return {
+        "algo": algo,
+        "seed": seed,
+        "returncode": 0,
+        "wall_s": round(float(rows[-1]["wall_time"]), 1),
+        "final_step": steps,
+        "final_return": float(rows[-1]["return_mean"]),
+        "curve": [(int(r["env_step"]), float(r["return_mean"])) for r in rows],
+        "command": f"stqe train --algo {algo} --env Pendulum-v1 --steps {steps} --seed "
+        f"{seed} --threads 1 --device cpu --no-progress",
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--algos", nargs="+", required=True)
@@ -85,6 +107,11 @@ def main() -> None:
     p.add_argument("--tag", required=True)
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel")
     p.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    p.add_argument(
+        "--summarize",
+        action="store_true",
+        help="only rebuild the results files from the existing run directories",
+    )
     p.add_argument("extra", nargs=argparse.REMAINDER, help="-- then extra stqe train flags")
     a = p.parse_args()
     extra = a.extra[1:] if a.extra[:1] == ["--"] else a.extra
@@ -92,13 +119,18 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(algo, s) for algo in a.algos for s in a.seeds]
     t0 = time.perf_counter()
-    with ThreadPoolExecutor(a.jobs) as pool:
-        results = list(
-            pool.map(lambda j: run_one(j[0], j[1], a.steps, out, a.threads, extra), jobs)
-        )
+    if a.summarize:
+        results = [r for algo, s in jobs if (r := read_run(algo, s, a.steps, out)) is not None]
+    else:
+        with ThreadPoolExecutor(a.jobs) as pool:
+            results = list(
+                pool.map(lambda j: run_one(j[0], j[1], a.steps, out, a.threads, extra), jobs)
+            )
     summary = {}
     for algo in a.algos:
         finals = np.array([r["final_return"] for r in results if r["algo"] == algo])
+        if finals.size == 0:
+            continue
         summary[algo] = {
             "mean": float(np.mean(finals)),
             "std": float(np.std(finals)),
@@ -114,7 +146,8 @@ def main() -> None:
         "machine": f"{os.cpu_count()} CPUs, torch threads per run {a.threads}, "
         f"{a.jobs} runs in parallel",
         "total_wall_s": round(time.perf_counter() - t0, 1),
-        "command": "python benchmarks/learning.py " + " ".join(sys.argv[1:]),
+        "command": "python benchmarks/learning.py "
+        + " ".join(x for x in sys.argv[1:] if x != "--summarize"),
         "summary": summary,
         "runs": results,
     }

@@ -1,6 +1,6 @@
 """stqe: sample-efficient, self-tuning off-policy deep RL (SAC, REDQ, AQE, STQE, TQC, ACC-TQC).
 
-All six algorithms are presets of one vectorized ensemble actor-critic (see DESIGN in docs/).
+All six algorithms are presets of one vectorized ensemble actor-critic (docs/architecture.md).
 """
 
 from stqe.api import ACCTQC, AQE, REDQ, SAC, STQE, TQC, Algorithm, load

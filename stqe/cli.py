@@ -25,10 +25,9 @@ def _none_or(conv: Any) -> Any:
     return parse
 
 
-def _add_field(group: argparse._ArgumentGroup, f: dataclasses.Field[Any]) -> None:
+def _add_field(group: argparse._ArgumentGroup, f: dataclasses.Field[Any], default: Any) -> None:
     ann = str(f.type)
     help_ = f.metadata.get("help", "")
-    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
     kw: dict[str, Any] = {
         "dest": f.name,
         "default": argparse.SUPPRESS,
@@ -47,7 +46,24 @@ def _add_field(group: argparse._ArgumentGroup, f: dataclasses.Field[Any]) -> Non
     group.add_argument(flag, type=_none_or(base) if "None" in ann else base, **kw)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _peek_algo(argv: list[str]) -> str:
+    """The --algo value on the command line (so --help can show that preset's defaults)."""
+    for i, tok in enumerate(argv):
+        if tok == "--algo" and i + 1 < len(argv):
+            return argv[i + 1]
+        if tok.startswith("--algo="):
+            return tok.split("=", 1)[1]
+    return "stqe"
+
+
+def build_parser(algo: str = "stqe") -> argparse.ArgumentParser:
+    """The CLI; ``train --help`` shows the defaults of the preset ``algo`` on Pendulum-v1."""
+    from stqe.presets import make_config
+
+    try:
+        shown = make_config(algo)
+    except StqeError:  # an unknown --algo is reported by cmd_train
+        shown = make_config("stqe")
     p = argparse.ArgumentParser(
         prog="stqe",
         description="Self-tuning Q-ensembles and the SAC/REDQ/AQE/TQC/ACC-TQC family on Gymnasium.",
@@ -64,9 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--name", default=None, help="run directory name (default ALGO_ENV_sSEED)")
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     for sec, typ in SECTIONS.items():
-        g = t.add_argument_group(f"{sec} options")
+        g = t.add_argument_group(f"{sec} options (defaults: the {shown.algo} preset)")
         for f in dataclasses.fields(typ):
-            _add_field(g, f)
+            _add_field(g, f, getattr(getattr(shown, sec), f.name))
 
     e = sub.add_parser("eval", help="evaluate a trained run with deterministic episodes")
     e.add_argument("run_dir", help="run directory (or a model .pt file)")
@@ -141,7 +157,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(_peek_algo(argv)).parse_args(argv)
     try:
         return {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot}[args.command](args)
     except StqeError as exc:

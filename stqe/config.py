@@ -49,8 +49,8 @@ class RuleConfig:
     drop: float = _f(
         0.0,
         "drop count: mean_of_lowest drops K pooled values; truncated_quantiles drops d per member "
-        "(total round_half_even(E*d)); with the calibrator this is only the start value unless "
-        "calib_init is set",
+        "(total round_half_even(E*d)); with the calibrator on, truncated_quantiles starts from "
+        "this d and mean_of_lowest from ceil(E*K/2) (calib_init overrides both)",
     )
     actor_reads: str = _f(
         "mean",

@@ -3,7 +3,11 @@
 A preset is a set of config overrides; per-environment overrides follow and user overrides last.
 Shared by all: 2×256 ReLU MLPs, Adam 3e-4, batch 256, γ 0.99, τ 0.005, replay 1e6, learned α
 from 1.0 with target entropy −dim(A), 5000 uniform-random warm-up steps (the seed's protocol;
-official TQC/ACC act with the untrained policy instead, §4 and §9.6 — a stated deviation).
+official TQC/ACC act with the untrained policy instead, §4 and §9.6 — a stated deviation),
+updates from the step that stores the ``warmup``-th transition (REDQ waits one step more; this
+puts STQE's first calibration at env step 5200, the seed log's 0-based 5199), and every layer
+initialised like ``torch.nn.Linear`` (REDQ and pranz24 use Xavier-uniform weights with zero
+biases; a stated deviation).
 """
 
 from __future__ import annotations
@@ -28,7 +32,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         ensemble_size=10,
         outputs=1,
         rule="mean_of_lowest",
-        drop=5,
         actor_reads="mean",
         utd=5,
         calibrate=True,
