@@ -98,6 +98,19 @@ def read_run(algo: str, seed: int, steps: int, out: Path) -> dict[str, object] |
     }
 
 
+def _args_without(args: list[str], flag: str, valued: str) -> list[str]:
+    """The command line minus ``flag`` and ``valued VALUE`` (bookkeeping-only options)."""
+    out, skip = [], False
+    for x in args:
+        if skip:
+            skip = False
+        elif x == valued:
+            skip = True
+        elif x != flag:
+            out.append(x)
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--algos", nargs="+", required=True)
@@ -112,13 +125,13 @@ def main() -> None:
         action="store_true",
         help="only rebuild the results files from the existing run directories",
     )
+    p.add_argument("--note", default="", help="free text added to the results files")
     p.add_argument("extra", nargs=argparse.REMAINDER, help="-- then extra stqe train flags")
     a = p.parse_args()
     extra = a.extra[1:] if a.extra[:1] == ["--"] else a.extra
     out = HERE / "runs" / a.tag
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(algo, s) for algo in a.algos for s in a.seeds]
-    t0 = time.perf_counter()
     if a.summarize:
         results = [r for algo, s in jobs if (r := read_run(algo, s, a.steps, out)) is not None]
     else:
@@ -143,11 +156,10 @@ def main() -> None:
         "seeds": a.seeds,
         "target": a.target,
         "protocol": "eval every 2000 env steps, 10 deterministic episodes, separate env",
-        "machine": f"{os.cpu_count()} CPUs, torch threads per run {a.threads}, "
-        f"{a.jobs} runs in parallel",
-        "total_wall_s": round(time.perf_counter() - t0, 1),
+        "machine": f"{os.cpu_count()} CPUs, torch threads per run {a.threads}",
+        "note": a.note,
         "command": "python benchmarks/learning.py "
-        + " ".join(x for x in sys.argv[1:] if x != "--summarize"),
+        + " ".join(x for x in _args_without(sys.argv[1:], "--summarize", "--note")),
         "summary": summary,
         "runs": results,
     }
@@ -155,23 +167,37 @@ def main() -> None:
     res.mkdir(exist_ok=True)
     (res / f"learning_{a.tag}.json").write_text(json.dumps(doc, indent=2))
     lines = [
-        f"# Learning benchmark `{a.tag}`: Pendulum-v1, {a.steps} env steps, seeds {a.seeds}",
+        f"# Learning benchmark `{a.tag}`: Pendulum-v1, {a.steps} env steps",
         "",
-        f"Command: `{doc['command']}`",
+        f"Command: `{doc['command']}` (each run is the `stqe train` command listed in the "
+        f"JSON file beside this one).",
         "",
         f"Protocol: {doc['protocol']}; final = evaluation at step {a.steps}. "
-        f"Target: mean final return >= {a.target}.",
+        f"Target: mean final return >= {a.target}. Machine: {doc['machine']}.",
         "",
-        "| algo | mean ± std (final) | per seed | target met | wall s per run |",
+    ]
+    if a.note:
+        lines += [a.note, ""]
+    lines += [
+        "| algo | seeds done | mean ± std (final) | per seed | target met |",
         "|---|---|---|---|---|",
     ]
-    for algo, s in summary.items():
-        walls = [r["wall_s"] for r in results if r["algo"] == algo]
-        per = ", ".join(f"{v:.1f}" for v in s["per_seed"])
+    for algo, sm in summary.items():
+        per = ", ".join(f"{v:.1f}" for v in sm["per_seed"])
+        done = sum(r["algo"] == algo for r in results)
         lines.append(
-            f"| {algo} | {s['mean']:.1f} ± {s['std']:.1f} | {per} | "
-            f"{'yes' if s['meets_target'] else 'NO'} | {np.median(walls):.0f} |"
+            f"| {algo} | {done} of {len(a.seeds)} | {sm['mean']:.1f} ± {sm['std']:.1f} | {per} | "
+            f"{'yes' if sm['meets_target'] else 'NO'} |"
         )
+    steps = sorted({st for r in results for st, _ in r["curve"]})
+    lines += ["", "Mean evaluation return across finished seeds at each evaluation:", ""]
+    lines += ["| algo | " + " | ".join(str(x) for x in steps) + " |", "|---|" + "---|" * len(steps)]
+    for algo in summary:
+        row = []
+        for st in steps:
+            vals = [v for r in results if r["algo"] == algo for x, v in r["curve"] if x == st]
+            row.append(f"{np.mean(vals):.0f}" if vals else "")
+        lines.append(f"| {algo} | " + " | ".join(row) + " |")
     (res / f"learning_{a.tag}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
