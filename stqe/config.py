@@ -159,10 +159,6 @@ class Config:
                 apply_overrides(cfg, d[name])
         return cfg
 
-    def field_names(self) -> dict[str, str]:
-        """Map each flat field name to its section."""
-        return field_sections()
-
 
 def field_sections() -> dict[str, str]:
     """Flat field name -> section name (names are unique across sections)."""
