@@ -329,6 +329,10 @@ def _crash_log(argv: list[str], exc: BaseException) -> Path | None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] in (["train"], ["sweep"]):
+        from stqe.runtime import flush_denormals
+
+        flush_denormals()  # before anything starts torch's thread pool (runtime.py)
     args = build_parser(_peek_algo(argv)).parse_args(argv)
     try:
         commands = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot}

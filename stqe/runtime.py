@@ -5,6 +5,17 @@ glibc's default mmap threshold, so every allocation maps fresh pages and pays pa
 first touch; on a 2-core machine that was about a quarter of a critic update. Raising the mmap
 and trim thresholds lets freed blocks be reused (the effect PyTorch's CPU tuning guide gets from
 jemalloc/tcmalloc). Set ``STQE_MALLOC_TUNING=0`` to leave the allocator alone.
+
+Denormal floats: Adam's first moment of a dead ReLU unit decays by β₁ = 0.9 per step through
+the subnormal range (below 1.2e-38) before it reaches zero, and x86 cores take a microcode
+assist on every subnormal operand. With a few percent of such entries the fused Adam step of a
+10-member critic took 1.8 ms instead of 0.34 ms. ``configure_cpu`` turns on flush-to-zero and
+denormals-are-zero (what TensorFlow does on its CPU threads), so subnormals read and write as 0;
+values that small (|x| < 1.2e-38) have no effect on a network whose weights are ~1e-2. The flag
+is per thread and torch's intra-op threads inherit it only when they are created, so it is set
+before ``torch.set_num_threads``; a process that already ran parallel torch ops keeps subnormal
+arithmetic on its existing worker threads (slower, same results to ~1e-38). Set
+``STQE_FLUSH_DENORMAL=0`` to leave the floating-point mode alone.
 """
 
 from __future__ import annotations
@@ -13,6 +24,8 @@ import ctypes
 import ctypes.util
 import os
 import sys
+
+import torch
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 _done = False
@@ -34,3 +47,20 @@ def tune_malloc(threshold: int = 1 << 30) -> bool:
         return False
     _done = ok
     return ok
+
+
+def flush_denormals() -> bool:
+    """Turn on flush-to-zero / denormals-are-zero for this thread (and threads created after
+    it); returns whether it is on. ``STQE_FLUSH_DENORMAL=0`` leaves the mode alone."""
+    if os.environ.get("STQE_FLUSH_DENORMAL") == "0":
+        return False
+    return bool(torch.set_flush_denormal(True))
+
+
+def configure_cpu(threads: int = 0) -> None:
+    """The process settings of a CPU training run, in the order that makes them stick:
+    flush denormals, then the intra-op thread count (``threads`` > 0), then the allocator."""
+    flush_denormals()
+    if threads > 0:
+        torch.set_num_threads(threads)
+    tune_malloc()

@@ -52,7 +52,7 @@ from stqe.errors import StqeError
 from stqe.evaluation import bias_probe, episode_cap, evaluate
 from stqe.logger import RunLogger
 from stqe.replay import ReplayBuffer
-from stqe.runtime import tune_malloc
+from stqe.runtime import configure_cpu
 from stqe.seeding import ProbeStreams, bitgen_state, eval_seeds, set_bitgen_state
 from stqe.status import STATUS_FILE, RunLock, read_status, write_status
 
@@ -220,10 +220,10 @@ class Trainer:
                 f"run directory '{run_dir}' already holds a run{state}; continue it with "
                 f"`stqe train --resume {run_dir}` or stqe.load('{run_dir}'), or choose a new one"
             )
-        if r.threads > 0:
-            torch.set_num_threads(r.threads)
         if self.device.type == "cpu":
-            tune_malloc()
+            configure_cpu(r.threads)
+        elif r.threads > 0:
+            torch.set_num_threads(r.threads)
         seed_everything(r.seed)
         raw = self.env.env.action_space  # the environment's own bounds (RescaleAction inside)
         self.action_low = np.asarray(raw.low, np.float64)

@@ -119,12 +119,12 @@ def run_one(
         import torch
 
         from stqe.checkpoint import CHECKPOINT_FILE, save_json
+        from stqe.runtime import configure_cpu
         from stqe.trainer import RunInterrupted, Trainer, clear_run_dir
 
         cfg = Config.from_dict(config_dict)
         n = cfg.run.threads if cfg.run.threads > 0 else threads
-        if n > 0:
-            torch.set_num_threads(n)
+        configure_cpu(n)  # denormal flush before the thread pool exists (runtime.py)
         steps = cfg.run.steps
         st = read_status(path)
         if st is not None and st.get("status") == "running":
