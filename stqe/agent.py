@@ -19,6 +19,7 @@ from torch import Tensor
 from stqe.calibration import CalibrationRecord, DropCalibrator, ReturnTracker, Schedule
 from stqe.config import Config, resolve, total_drop
 from stqe.nn import EnsembleCritic, TanhGaussianActor
+from stqe.nn.compiling import compile_critic
 from stqe.replay import Batch, ReplayBuffer
 from stqe.rules import DropRule, Rule, build_rule
 
@@ -52,6 +53,11 @@ class Agent:
         self.actor_opt = make_adam(list(self.actor.parameters()), o.lr)
         self.alpha_opt = make_adam([self.log_alpha], o.lr)
         self._bf16 = o.precision == "bf16"
+        # The critic passes of the critic steps: the modules, or with ``compile`` compiled
+        # wrappers of them, built at the first critic step (nn/compiling.py).
+        self._online_net: Any = self.critic.online
+        self._target_net: Any = self.critic.target
+        self._compile_pending = o.compile
         self.generator = torch.Generator(device=device)
         self.generator.manual_seed(cfg.run.seed)
         self.grad_steps = 0
@@ -99,16 +105,28 @@ class Agent:
                 # (B, A), (B, 1)
                 next_act, next_logp = self.actor.sample(batch.next_obs, self.generator)
                 members = self.rule.select_members(self.generator, self.device)
-                next_q = self.critic.target_values(batch.next_obs, next_act, members)  # (E', B, K)
+                x = torch.cat([batch.next_obs, next_act], dim=-1)
+                if self._compile_pending:
+                    self._compile_critic(torch.cat([batch.obs, batch.act], dim=-1), x, members)
+                next_q = self._target_net(x, members)  # (E', B, K) target-network values
             backup = self.rule.target(next_q.float())  # (B, K'), sorted and dropped in fp32
             mask = 1.0 - batch.terminated  # (B, 1)
             return batch.rew + self.cfg.optim.gamma * mask * (backup - alpha * next_logp)
+
+    def _compile_critic(self, x: Tensor, x_next: Tensor, members: Tensor | None) -> None:
+        """``compile``: compile both critic passes on this step's shapes (once per agent)."""
+        self._compile_pending = False
+        with torch.enable_grad():
+            self._online_net, self._target_net = compile_critic(
+                self.critic.online, self.critic.target, x, x_next, members, self._matmuls()
+            )
+        self.critic_opt.zero_grad(set_to_none=True)
 
     def critic_step(self, batch: Batch, alpha: Tensor) -> tuple[Tensor, Tensor]:
         """One gradient step on all members, then the Polyak update; returns (loss, mean Q)."""
         y = self.critic_target(batch, alpha)
         with self._matmuls():
-            q = self.critic(batch.obs, batch.act)  # (E, B, K)
+            q = self._online_net(torch.cat([batch.obs, batch.act], dim=-1))  # (E, B, K)
         loss = self.rule.loss(q.float(), y)  # the loss and its reductions in fp32
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -120,6 +120,12 @@ class OptimConfig:
         "the losses stay fp32",
         ("fp32", "bf16"),
     )
+    compile: bool = _f(
+        False,
+        "torch.compile the critic networks (online and target passes of the critic steps): a "
+        "one-time compile of ~10 s at the first update; falls back to eager with a warning if "
+        "compilation fails",
+    )
 
 
 @dataclass
