@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 
 from stqe.presets import make_config
+from stqe.runtime import flush_denormals
 from stqe.trainer import Trainer
 
 HERE = Path(__file__).resolve().parent
@@ -136,6 +137,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--note", default="", help="free text for the results file (e.g. the load)")
     a = p.parse_args()
+    flush_denormals()  # as the CLI does, before torch's thread pool starts (stqe/runtime.py)
     results = [profile(algo, a.steps, a.threads) for algo in a.algos]
     doc = {
         "command": f"python benchmarks/profile_step.py --algos {' '.join(a.algos)} --steps "
