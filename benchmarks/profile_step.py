@@ -40,10 +40,10 @@ PARTS: list[tuple[str, tuple[str, str, str, str]]] = [
     # act() and the Polyak update are @torch.no_grad() functions: cProfile sees the decorator
     (
         "  act(): policy sample + host copy",
-        ("_contextlib.py", "decorate_context", "trainer.py", "step"),
+        ("_contextlib.py", "decorate_context", "trainer.py", "env_part"),
     ),
-    ("  env.step (Gymnasium, RescaleAction)", ("core.py", "step", "trainer.py", "step")),
-    ("  replay add", ("replay.py", "add", "trainer.py", "step")),
+    ("  env.step (Gymnasium, RescaleAction)", ("core.py", "step", "trainer.py", "env_part")),
+    ("  replay add", ("replay.py", "add", "trainer.py", "env_part")),
     ("  update: G critic steps + actor/α", ("agent.py", "update", "trainer.py", "step")),
     ("    replay sample indices", ("replay.py", "sample_indices", "agent.py", "update")),
     ("    replay gather", ("replay.py", "gather", "agent.py", "update")),
@@ -62,10 +62,10 @@ PARTS: list[tuple[str, tuple[str, str, str, str]]] = [
     ("      Polyak update", ("_contextlib.py", "decorate_context", "agent.py", "critic_step")),
     ("    actor + α step", ("agent.py", "actor_step", "agent.py", "update")),
     # once per log_every / eval_every / episode / checkpoint_every steps: see "per call"
-    ("  train.csv row + status.json", ("trainer.py", "_log_train", "trainer.py", "step")),
-    ("  evaluation + bias probe", ("trainer.py", "evaluate_now", "trainer.py", "step")),
-    ("  episode-end snapshot", ("trainer.py", "_capture", "trainer.py", "step")),
-    ("  calibration (STQE)", ("agent.py", "maybe_calibrate", "trainer.py", "step")),
+    ("  train.csv row + status.json", ("trainer.py", "_log_train", "trainer.py", "end_step")),
+    ("  evaluation + bias probe", ("trainer.py", "evaluate_now", "trainer.py", "end_step")),
+    ("  episode-end snapshot", ("trainer.py", "_capture", "trainer.py", "end_step")),
+    ("  calibration (STQE)", ("agent.py", "maybe_calibrate", "trainer.py", "env_part")),
 ]
 
 

@@ -117,9 +117,11 @@ class LoopEnsemble:
         }
 
 
-def gemm_gflops(n: int = 2048, reps: int = 10, dtype: torch.dtype = torch.float32) -> float:
+def gemm_gflops(n: int = 2048, reps: int = 20, dtype: torch.dtype = torch.float32) -> float:
+    """Median throughput of an n×n matmul after 10 warm-up calls (bf16 on AMX needs several
+    calls before it runs at speed: with 3 warm-ups this measured a third of the rate)."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    for _ in range(3):
+    for _ in range(10):
         a @ b
     ts = []
     for _ in range(reps):
@@ -257,6 +259,8 @@ def main() -> None:
     p.add_argument("--whole-run", action="store_true", help="also time 10 000-step STQE runs")
     p.add_argument("--no-malloc-tuning", action="store_true")
     a = p.parse_args()
+    # a cold compiler cache, so "first update s" of the compile variants is the one-time cost
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", tempfile.mkdtemp(prefix="stqe-inductor-"))
     flush_denormals()
     torch.set_num_threads(a.threads)
     malloc = False if a.no_malloc_tuning else tune_malloc()

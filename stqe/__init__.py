@@ -6,6 +6,7 @@ All six algorithms are presets of one vectorized ensemble actor-critic (docs/arc
 from stqe.api import ACCTQC, AQE, REDQ, SAC, STQE, TQC, Algorithm, load
 from stqe.config import Config
 from stqe.errors import StqeError
+from stqe.multiseed import train_seeds
 from stqe.presets import PRESETS, make_config
 
 __version__ = "0.1.0"
@@ -23,4 +24,5 @@ __all__ = [
     "__version__",
     "load",
     "make_config",
+    "train_seeds",
 ]

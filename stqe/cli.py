@@ -83,11 +83,19 @@ def build_parser(algo: str = "stqe") -> argparse.ArgumentParser:
     t.add_argument("--name", default=None, help="run directory name (default ALGO_ENV_sSEED)")
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     t.add_argument(
+        "--seeds",
+        default=None,
+        help="train several seeds in one process, e.g. 0-4 or 0,2,5: one run directory per "
+        "seed (ALGO_ENV_sSEED, or NAME_sSEED with --name), the updates of all seeds batched",
+    )
+    t.add_argument(
         "--resume",
         metavar="RUN_DIR",
+        nargs="+",
         default=None,
         help="continue RUN_DIR from its checkpoint.pt to its configured --steps (or a larger "
-        "--steps N); only --steps, --device, --threads and --no-progress may be given with it",
+        "--steps N); several RUN_DIRs (the seeds of one --seeds run) continue together; only "
+        "--steps, --device, --threads and --no-progress may be given with it",
     )
     for sec, typ in SECTIONS.items():
         g = t.add_argument_group(f"{sec} options (defaults: the {shown.algo} preset)")
@@ -155,8 +163,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     fields = {f.name for typ in SECTIONS.values() for f in dataclasses.fields(typ)}
     overrides = {k: v for k, v in vars(args).items() if k in fields}
     if args.resume is not None:
+        if args.seeds is not None:
+            raise StqeError("--seeds cannot be given with --resume: list the run directories")
+        if len(args.resume) > 1:
+            return _resume_group(args, overrides)
+        args.resume = args.resume[0]
         return _resume(args, overrides)
     algo = canonical(args.algo)
+    if args.seeds is not None:
+        return _train_seeds(args, algo, overrides)
     cfg = make_config(algo, overrides.pop("env", "Pendulum-v1"), **overrides)
     name = _check_name(args.name) if args.name is not None else None
     name = name or f"{algo}_{cfg.run.env.replace('/', '-')}_s{cfg.run.seed}"
@@ -167,6 +182,88 @@ def cmd_train(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return _run(trainer, cfg.run.steps, args.no_progress)
+
+
+def _train_seeds(args: argparse.Namespace, algo: str, overrides: dict[str, Any]) -> int:
+    """--seeds: one trainer and run directory per seed, stepped as one group."""
+    from stqe.experiments.spec import parse_seeds
+    from stqe.multiseed import SeedGroupTrainer
+    from stqe.presets import make_config
+    from stqe.trainer import Trainer
+
+    if "seed" in overrides:
+        raise StqeError("give either --seed or --seeds, not both")
+    seeds = parse_seeds(args.seeds, "--seeds")
+    prefix = _check_name(args.name) if args.name is not None else None
+    env = overrides.pop("env", "Pendulum-v1")
+    trainers = []
+    try:
+        for seed in seeds:
+            cfg = make_config(algo, env, **overrides, seed=seed)
+            name = f"{prefix or algo + '_' + cfg.run.env.replace('/', '-')}_s{seed}"
+            run_dir = _unique_dir(Path(args.out), name)
+            trainers.append(Trainer(cfg, run_dir=run_dir, check_length=True))
+        group = SeedGroupTrainer(trainers)
+    except BaseException:
+        for t in trainers:
+            t.close()
+        raise
+    print(
+        f"stqe: training {algo} on {trainers[0].cfg.run.env} for {trainers[0].cfg.run.steps} "
+        f"steps, seeds {','.join(map(str, seeds))} in one process -> "
+        + ", ".join(str(t.run_dir) for t in trainers),
+        file=sys.stderr,
+    )
+    return _run(group, trainers[0].cfg.run.steps, args.no_progress)
+
+
+def _resume_group(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    """--resume DIR DIR ...: the seeds of one group continue together from their checkpoints."""
+    from stqe.checkpoint import CHECKPOINT_FILE, save_json
+    from stqe.multiseed import SeedGroupTrainer
+    from stqe.status import read_status
+    from stqe.trainer import Trainer, prepare_run_dir
+
+    extra = sorted(set(overrides) - RESUME_FLAGS)
+    if extra or args.name is not None:
+        bad = ", ".join("--" + k.replace("_", "-") for k in extra or ["name"])
+        raise StqeError(f"{bad} cannot be given with --resume: a run's config is fixed")
+    dirs = [Path(d) for d in args.resume]
+    for d in dirs:
+        if not (d / CHECKPOINT_FILE).is_file():
+            raise StqeError(
+                f"'{d}' has no checkpoint.pt; resume it alone with `stqe train --resume {d}`"
+            )
+        if (read_status(d) or {}).get("status") == "running":
+            raise StqeError(f"'{d}' is still running in another process (status.json)")
+    trainers = []
+    try:
+        for d in dirs:
+            t = Trainer.resume(d, device=overrides.get("device"))
+            trainers.append(t)
+            if "threads" in overrides:
+                t.cfg.run.threads = overrides["threads"]
+            steps = overrides.get("steps", t.cfg.run.steps)
+            if steps < t.env_step:
+                raise StqeError(f"--steps {steps} is below {d}'s checkpoint at {t.env_step}")
+            if steps != t.cfg.run.steps:
+                t.cfg.run.steps = steps
+                save_json(t.cfg.to_dict(), prepare_run_dir(d) / "config.json")
+        group = SeedGroupTrainer(trainers)
+    except BaseException:
+        for t in trainers:
+            t.close()
+        raise
+    steps = trainers[0].cfg.run.steps
+    if group.env_step >= steps:
+        group.close()
+        print(f"stqe: the runs are at env step {group.env_step} already; nothing to do")
+        return 0
+    print(
+        f"stqe: resuming {len(trainers)} seeds at env step {group.env_step} -> {steps} steps",
+        file=sys.stderr,
+    )
+    return _run(group, steps, args.no_progress)
 
 
 def _resume(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
@@ -235,32 +332,35 @@ def _restart(args: argparse.Namespace, run_dir: Path, overrides: dict[str, Any])
     return _run(Trainer(cfg, run_dir=run_dir), cfg.run.steps, args.no_progress)
 
 
-def _run(trainer: Any, end: int, no_progress: bool) -> int:
-    """Train to env step ``end``, then report; SIGINT/SIGTERM end with a checkpoint and the
-    command that resumes the run."""
+def _run(runner: Any, end: int, no_progress: bool) -> int:
+    """Train to env step ``end`` (one trainer, or a seed group), then report; SIGINT/SIGTERM
+    end with a checkpoint and the command that resumes the run(s)."""
     from stqe.trainer import RunInterrupted
 
-    run_dir = trainer.run_dir
+    trainers = getattr(runner, "trainers", [runner])
+    dirs = " ".join(str(t.run_dir) for t in trainers)
     try:
-        trainer.run_until(end, progress_bar=not no_progress)
+        runner.run_until(end, progress_bar=not no_progress)
     except RunInterrupted as exc:
-        trainer.close()
+        runner.close()
         print(
             f"stqe: stopped by {signal_name(exc.signum)} at env step {exc.env_step}; checkpoint at "
-            f"env step {exc.checkpoint_step}; continue with: stqe train --resume {run_dir}",
+            f"env step {exc.checkpoint_step}; continue with: stqe train --resume {dirs}",
             file=sys.stderr,
         )
         return 128 + exc.signum
     except BaseException:
-        trainer.close()
+        runner.close()
         raise
-    trainer.finish()
-    trainer.close()
-    last = trainer.logger.latest.get("eval", {})
-    print(
-        f"stqe: done; final evaluation return {last.get('return_mean', float('nan')):.1f} "
-        f"± {last.get('return_std', float('nan')):.1f}; logs, model.pt and plots in {run_dir}"
-    )
+    for t in trainers:
+        t.finish()
+        t.close()
+        last = t.logger.latest.get("eval", {})
+        print(
+            f"stqe: done; final evaluation return {last.get('return_mean', float('nan')):.1f} "
+            f"± {last.get('return_std', float('nan')):.1f}; logs, model.pt and plots in "
+            f"{t.run_dir}"
+        )
     return 0
 
 

@@ -25,13 +25,14 @@ import signal
 import time
 import traceback
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 from tqdm.auto import tqdm
 
 from stqe.agent import Agent
@@ -250,6 +251,7 @@ class Trainer:
         self._reset_seed: int | None = r.seed  # the seed of the first reset only
         self.env.action_space.seed(r.seed)
         self._metrics: dict[str, float] | None = None
+        self._episode_end = False
         rows = purge = None
         if _checkpoint is not None:
             self._load_checkpoint(_checkpoint)
@@ -300,60 +302,30 @@ class Trainer:
     def run_until(self, end: int, progress_bar: bool = False) -> None:
         """Train until env step ``end`` (``learn`` counts from the current step), evaluate at
         the end, write the checkpoint, model.pt and status.json."""
-        steps = max(end - self.env_step, 0)
-        if self.new_phase:
-            need = max(self.cfg.run.warmup, self.cfg.optim.batch_size)
-            warnings.warn(
-                "this model was loaded from a model file, which holds no replay buffer: learn() "
-                "starts a new training phase with an empty buffer and a fresh return tracker "
-                f"(updates resume once it holds {need} transitions). Load the run directory or "
-                "its checkpoint.pt to resume exactly.",
-                stacklevel=3,
-            )
-            self.new_phase = False
-        stopped: int | None = None
-        try:
-            with (
-                _stop_on_signals() as flag,
-                tqdm(
-                    total=steps,
-                    disable=not progress_bar,
-                    unit="step",
-                    dynamic_ncols=True,
-                    desc=self.cfg.algo,
-                ) as bar,
-            ):
-                self._begin(end)
-                while self.env_step < end and flag["signum"] is None:
-                    self.step()
-                    bar.update(1)
-                    row = self.logger.latest.get("eval")
-                    if row is not None and row["env_step"] == self.env_step:
-                        bar.set_postfix(ret=f"{row['return_mean']:.1f}", drop=row["drop"])
-                stopped = flag["signum"]
-                if stopped is None and self.env_step % self.cfg.run.eval_every != 0:
-                    self.evaluate_now()
-        except RunFailed as exc:
-            self._fail(str(exc), exc)
-            raise
-        except StqeError as exc:
-            self._fail(str(exc), exc)
-            raise RunFailed(str(exc)) from None
-        except KeyboardInterrupt:  # a second signal: stop at once, keep the last checkpoint
-            self._set_status("interrupted", "interrupted twice: stopped without a new checkpoint")
-            raise
-        except Exception as exc:
-            where = self._fail(f"{type(exc).__name__}: {exc}", exc)
-            raise RunFailed(
-                f"training stopped in env step {self.env_step + 1}: {type(exc).__name__}: {exc}"
-                + (f" (traceback in {where})" if where else "")
-            ) from exc
+        run_loop([self], end, self.step, progress_bar)
+
+    def warn_new_phase(self) -> None:
+        """A model loaded from a model file starts a new phase: say so once."""
+        if not self.new_phase:
+            return
+        need = max(self.cfg.run.warmup, self.cfg.optim.batch_size)
+        warnings.warn(
+            "this model was loaded from a model file, which holds no replay buffer: learn() "
+            "starts a new training phase with an empty buffer and a fresh return tracker "
+            f"(updates resume once it holds {need} transitions). Load the run directory or "
+            "its checkpoint.pt to resume exactly.",
+            stacklevel=5,  # learn()'s caller
+        )
+        self.new_phase = False
+
+    def finish_run(self, stopped: int | None) -> None:
+        """After the loop: the checkpoint, then model.pt and "finished", or "interrupted"."""
         self.write_checkpoint()
         if stopped is not None:
             name = signal.Signals(stopped).name
             self._set_status("interrupted", f"stopped by {name}")
             self.logger.flush()
-            raise RunInterrupted(stopped, self.env_step, self.checkpoint_step)
+            return
         if self.run_dir is not None:
             self.save(self.run_dir / MODEL_FILE)
         self._set_status("finished", "")
@@ -369,6 +341,13 @@ class Trainer:
 
     def step(self) -> None:
         """One environment step and its updates."""
+        if self.env_part():
+            self.take_metrics(self.agent.update(self.replay))
+        self.end_step()
+
+    def env_part(self) -> bool:
+        """The env side of a step: act, store, close an episode and calibrate; returns whether
+        the updates are due (a seed group runs them batched, stqe/multiseed.py)."""
         r, agent = self.cfg.run, self.agent
         if self._obs is None:
             obs, _ = self.env.reset(seed=self._reset_seed)
@@ -406,13 +385,20 @@ class Trainer:
             self._obs = None
         else:
             self._obs = next_obs
-        if len(self.replay) >= max(r.warmup, self.cfg.optim.batch_size):
-            metrics = agent.update(self.replay)
-            self._grad_window += self.cfg.optim.utd
-            check = float(metrics["critic_loss"] + metrics["actor_loss"])  # one host sync
-            if not math.isfinite(check):
-                raise self._diverged("a non-finite critic or actor loss")
-            self._metrics = {k: float(v) for k, v in metrics.items()}
+        self._episode_end = episode_end
+        return len(self.replay) >= max(r.warmup, self.cfg.optim.batch_size)
+
+    def take_metrics(self, metrics: dict[str, Tensor]) -> None:
+        """Record one env step's update metrics (one host sync; non-finite losses stop)."""
+        self._grad_window += self.cfg.optim.utd
+        check = float(metrics["critic_loss"] + metrics["actor_loss"])
+        if not math.isfinite(check):
+            raise self._diverged("a non-finite critic or actor loss")
+        self._metrics = {k: float(v) for k, v in metrics.items()}
+
+    def end_step(self) -> None:
+        """Log, evaluate and keep the episode-end snapshot on their env-step multiples."""
+        r, episode_end = self.cfg.run, self._episode_end
         if self.env_step % r.log_every == 0:
             self._log_train()
         if self.env_step % r.eval_every == 0:
@@ -637,6 +623,65 @@ class Trainer:
         if self._lock is not None:
             self._lock.release()
             self._lock = None
+
+
+def run_loop(
+    trainers: list[Trainer], end: int, step: Callable[[], None], progress_bar: bool = False
+) -> None:
+    """Call ``step`` until every trainer is at env step ``end`` or a signal arrives (one
+    trainer, or a seed group stepping all of them), evaluate at the end, and write each one's
+    checkpoint, model.pt and status. An error marks every trainer failed."""
+    lead = trainers[0]
+    steps = max(end - lead.env_step, 0)
+    for t in trainers:
+        t.warn_new_phase()
+    stopped: int | None = None
+    try:
+        with (
+            _stop_on_signals() as flag,
+            tqdm(
+                total=steps,
+                disable=not progress_bar,
+                unit="step",
+                dynamic_ncols=True,
+                desc=lead.cfg.algo,
+            ) as bar,
+        ):
+            for t in trainers:
+                t._begin(end)
+            while lead.env_step < end and flag["signum"] is None:
+                step()
+                bar.update(1)
+                row = lead.logger.latest.get("eval")
+                if row is not None and row["env_step"] == lead.env_step:
+                    bar.set_postfix(ret=f"{row['return_mean']:.1f}", drop=row["drop"])
+            stopped = flag["signum"]
+            if stopped is None and lead.env_step % lead.cfg.run.eval_every != 0:
+                for t in trainers:
+                    t.evaluate_now()
+    except RunFailed as exc:
+        for t in trainers:
+            t._fail(str(exc), exc)
+        raise
+    except StqeError as exc:
+        for t in trainers:
+            t._fail(str(exc), exc)
+        raise RunFailed(str(exc)) from None
+    except KeyboardInterrupt:  # a second signal: stop at once, keep the last checkpoint
+        for t in trainers:
+            t._set_status("interrupted", "interrupted twice: stopped without a new checkpoint")
+        raise
+    except Exception as exc:
+        wheres = [t._fail(f"{type(exc).__name__}: {exc}", exc) for t in trainers]
+        where = wheres[0]
+        raise RunFailed(
+            f"training stopped in env step {lead.env_step + 1}: {type(exc).__name__}: {exc}"
+            + (f" (traceback in {where})" if where else "")
+        ) from exc
+    for t in trainers:
+        t.finish_run(stopped)
+    if stopped is not None:
+        raise RunInterrupted(stopped, lead.env_step, lead.checkpoint_step)
 
 
 def clear_run_dir(run_dir: Path) -> None:

@@ -13,6 +13,22 @@ _EPS = 1e-6  # §0.3: ε inside log(1 − tanh²(u) + ε)
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
+def gaussian_head(out: Tensor) -> tuple[Tensor, Tensor]:
+    """Network output (…, 2A) -> (μ, clamped log σ), in fp32 even under bf16 autocast."""
+    mu, log_std = out.float().chunk(2, dim=-1)
+    return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+
+def tanh_gaussian_sample(mu: Tensor, log_std: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
+    """a = tanh(μ + σ·noise) and log π(a|s) summed over action dims (…, 1) (§0.3)."""
+    std = log_std.exp()
+    u = mu + std * noise
+    a = torch.tanh(u)
+    # log N(u; μ, σ) with (u − μ)/σ = noise, minus the tanh Jacobian.
+    logp = -0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI - torch.log(1.0 - a.pow(2) + _EPS)
+    return a, logp.sum(dim=-1, keepdim=True)
+
+
 def mlp(sizes: list[int]) -> nn.Sequential:
     """ReLU MLP with a linear output layer."""
     layers: list[nn.Module] = []
@@ -36,8 +52,7 @@ class TanhGaussianActor(nn.Module):
         self.net = mlp([obs_dim, *hidden, 2 * act_dim])
 
     def _dist(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        mu, log_std = self.net(obs).float().chunk(2, dim=-1)  # fp32 even under bf16 autocast
-        return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return gaussian_head(self.net(obs))
 
     def sample(
         self, obs: Tensor, generator: torch.Generator | None = None
@@ -47,13 +62,8 @@ class TanhGaussianActor(nn.Module):
         ``generator`` draws the Gaussian noise (the agent's own stream; torch's global RNG when
         ``None``), so training, evaluation and the bias probe never share a random stream."""
         mu, log_std = self._dist(obs)
-        std = log_std.exp()
         noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
-        u = mu + std * noise
-        a = torch.tanh(u)
-        # log N(u; μ, σ) with (u − μ)/σ = noise, minus the tanh Jacobian.
-        logp = -0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI - torch.log(1.0 - a.pow(2) + _EPS)
-        return a, logp.sum(dim=-1, keepdim=True)
+        return tanh_gaussian_sample(mu, log_std, noise)
 
     def deterministic(self, obs: Tensor) -> Tensor:
         """The mean action tanh(μ(s)) used for evaluation (§1 pitfall 5)."""

@@ -45,6 +45,20 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(b, x, w)
 
 
+def ensemble_mlp(x: Tensor, layers: list[tuple[Tensor, Tensor]]) -> Tensor:
+    """E ReLU MLPs over given weights: (B, in) shared, or (E, B, in) per member -> (E, B, out).
+
+    ``layers`` = [(W (E, in, out), b (E, 1, out)), …]; the one implementation of the critic's
+    arithmetic (EnsembleMLP and the seed group of stqe/multiseed.py both call it)."""
+    for i, (w, b) in enumerate(layers):
+        if x.dim() == 2:
+            x = x.expand(w.shape[0], *x.shape)  # stride-0 view, no copy
+        x = torch.baddbmm(b, x, w)
+        if i < len(layers) - 1:
+            x = x.relu_()  # in place: baddbmm's backward does not need its output
+    return x
+
+
 class EnsembleMLP(nn.Module):
     """E independent ReLU MLPs in lock-step: (B, in) -> (E, B, out)."""
 
@@ -56,11 +70,10 @@ class EnsembleMLP(nn.Module):
         )
 
     def forward(self, x: Tensor, members: Tensor | None = None) -> Tensor:
-        for i, layer in enumerate(self.layers):
-            x = layer(x, members)
-            if i < len(self.layers) - 1:
-                x = x.relu_()  # in place: baddbmm's backward does not need its output
-        return x
+        wb = [(layer.weight, layer.bias) for layer in self.layers]
+        if members is not None:
+            wb = [(w.index_select(0, members), b.index_select(0, members)) for w, b in wb]
+        return ensemble_mlp(x, wb)
 
 
 class EnsembleCritic(nn.Module):
