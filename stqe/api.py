@@ -63,10 +63,19 @@ class Algorithm:
     def num_timesteps(self) -> int:
         return self.trainer.env_step
 
-    def learn(self, total_timesteps: int, progress_bar: bool = False) -> Algorithm:
+    def learn(
+        self, total_timesteps: int, callback: Any = None, progress_bar: bool = False
+    ) -> Algorithm:
         """Train for ``total_timesteps`` more environment steps; repeated calls and loaded runs
-        continue counting (SB3's ``reset_num_timesteps=False``)."""
-        self.trainer.learn(total_timesteps, progress_bar=progress_bar)
+        continue counting (SB3's ``reset_num_timesteps=False``). ``callback``: an SB3-shaped
+        callback, a list of them or a function ``f(locals, globals) -> bool``; one returning
+        False stops training (stqe/callbacks.py)."""
+        from stqe.callbacks import as_callback
+
+        cb = as_callback(callback)
+        if cb is not None:
+            cb.init_callback(self)
+        self.trainer.learn(total_timesteps, progress_bar=progress_bar, callback=cb)
         return self
 
     def predict(

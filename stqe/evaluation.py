@@ -12,7 +12,7 @@ Normalised bias = bias / max(|mean return|, 10); std is the population std (np.s
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
@@ -29,6 +29,8 @@ class EvalResult:
     min: float
     max: float
     length: float
+    returns: list[float] = field(default_factory=list)  # per episode
+    lengths: list[int] = field(default_factory=list)
 
 
 def episode_cap(env: gym.Env, default: int) -> int:
@@ -55,7 +57,13 @@ def evaluate(
         lengths.append(n)
     a = np.asarray(returns)
     return EvalResult(
-        float(a.mean()), float(a.std()), float(a.min()), float(a.max()), float(np.mean(lengths))
+        float(a.mean()),
+        float(a.std()),
+        float(a.min()),
+        float(a.max()),
+        float(np.mean(lengths)),
+        [float(x) for x in returns],
+        lengths,
     )
 
 

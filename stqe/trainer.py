@@ -257,6 +257,8 @@ class Trainer:
             self._load_checkpoint(_checkpoint)
             rows, purge = _checkpoint["log_rows"], self.env_step + 1
         self.logger = RunLogger(run_dir, tensorboard, rows, purge)
+        # episode-end snapshots: kept for a run directory, or once a CheckpointCallback asks
+        self.keep_snapshots = run_dir is not None
         self._boundary = self._capture() if run_dir is not None else None
         self._t_start = time.perf_counter()
         self._t_window = self._t_start
@@ -286,7 +288,7 @@ class Trainer:
         return cls(cfg, env, file.parent, tensorboard, _checkpoint=data)
 
     # -------------------------------------------------------------------------------- the loop
-    def learn(self, steps: int, progress_bar: bool = False) -> None:
+    def learn(self, steps: int, progress_bar: bool = False, callback: Any = None) -> None:
         """Run ``steps`` more environment steps (checkpointing and guarded; see the module)."""
         steps = as_int(steps, "total_timesteps")
         if steps < 1:
@@ -297,12 +299,22 @@ class Trainer:
                 f"{self.cfg.run.warmup}-step random warm-up: no gradient step will be taken",
                 stacklevel=2,
             )
-        self.run_until(self.env_step + steps, progress_bar)
+        self.run_until(self.env_step + steps, progress_bar, callback)
 
-    def run_until(self, end: int, progress_bar: bool = False) -> None:
+    def run_until(self, end: int, progress_bar: bool = False, callback: Any = None) -> None:
         """Train until env step ``end`` (``learn`` counts from the current step), evaluate at
-        the end, write the checkpoint, model.pt and status.json."""
-        run_loop([self], end, self.step, progress_bar)
+        the end, write the checkpoint, model.pt and status.json. ``callback``: a
+        stqe.callbacks.BaseCallback already bound to its model (stqe/callbacks.py)."""
+        run_loop([self], end, self.step, progress_bar, callback)
+
+    def callback_locals(self) -> dict[str, Any]:
+        """What a callback sees as ``self.locals`` after an env step."""
+        return {
+            "env_step": self.env_step,
+            "episode_end": self._episode_end,
+            "metrics": self._metrics,
+            "trainer": self,
+        }
 
     def warn_new_phase(self) -> None:
         """A model loaded from a model file starts a new phase: say so once."""
@@ -318,9 +330,13 @@ class Trainer:
         )
         self.new_phase = False
 
-    def finish_run(self, stopped: int | None) -> None:
+    def finish_run(self, stopped: int | None, by_callback: bool = False) -> None:
         """After the loop: the checkpoint, then model.pt and "finished", or "interrupted"."""
         self.write_checkpoint()
+        if by_callback:
+            self._set_status("interrupted", f"stopped by a callback at env step {self.env_step}")
+            self.logger.flush()
+            return
         if stopped is not None:
             name = signal.Signals(stopped).name
             self._set_status("interrupted", f"stopped by {name}")
@@ -403,7 +419,7 @@ class Trainer:
             self._log_train()
         if self.env_step % r.eval_every == 0:
             self.evaluate_now()
-        if episode_end and self.run_dir is not None:
+        if episode_end and self.keep_snapshots:
             self._boundary = self._capture()
             last = self.checkpoint_step or 0
             if self.env_step // r.checkpoint_every > last // r.checkpoint_every:
@@ -537,10 +553,23 @@ class Trainer:
         """Write the last episode-end snapshot to ``checkpoint.pt``; returns its env step."""
         if self.run_dir is None or self._boundary is None:
             return None
-        snap = self._boundary
-        step = snap["counters"]["env_step"]
+        step = self.snapshot_step()
         if step == self.checkpoint_step and (self.run_dir / CHECKPOINT_FILE).exists():
             return step
+        self.write_checkpoint_to(self.run_dir / CHECKPOINT_FILE)
+        self.checkpoint_step = step
+        self._set_status(None, None)
+        return step
+
+    def snapshot_step(self) -> int | None:
+        """The env step of the last episode-end snapshot (None: none kept yet)."""
+        return None if self._boundary is None else int(self._boundary["counters"]["env_step"])
+
+    def write_checkpoint_to(self, path: Path) -> int:
+        """Write the last episode-end snapshot as a checkpoint file at ``path``, atomically."""
+        snap = self._boundary
+        if snap is None:
+            raise StqeError("no episode has ended yet, so there is no state to checkpoint")
         if not _all_finite(snap["agent"]):
             raise self._diverged("a non-finite network parameter")
         payload = {
@@ -552,10 +581,8 @@ class Trainer:
             **snap,
             "replay": self.replay.state_dict(at_mark=True),
         }
-        save_torch(payload, self.run_dir / CHECKPOINT_FILE)
-        self.checkpoint_step = step
-        self._set_status(None, None)
-        return step
+        save_torch(payload, Path(path))
+        return int(snap["counters"]["env_step"])
 
     def model_state(self) -> dict[str, Any]:
         return {
@@ -626,16 +653,22 @@ class Trainer:
 
 
 def run_loop(
-    trainers: list[Trainer], end: int, step: Callable[[], None], progress_bar: bool = False
+    trainers: list[Trainer],
+    end: int,
+    step: Callable[[], None],
+    progress_bar: bool = False,
+    callback: Any = None,
 ) -> None:
-    """Call ``step`` until every trainer is at env step ``end`` or a signal arrives (one
-    trainer, or a seed group stepping all of them), evaluate at the end, and write each one's
-    checkpoint, model.pt and status. An error marks every trainer failed."""
+    """Call ``step`` until every trainer is at env step ``end``, a signal arrives or the
+    callback returns False (one trainer, or a seed group stepping all of them), evaluate at the
+    end, and write each one's checkpoint, model.pt and status. An error marks every trainer
+    failed."""
     lead = trainers[0]
     steps = max(end - lead.env_step, 0)
     for t in trainers:
         t.warn_new_phase()
     stopped: int | None = None
+    by_callback = False
     try:
         with (
             _stop_on_signals() as flag,
@@ -649,14 +682,19 @@ def run_loop(
         ):
             for t in trainers:
                 t._begin(end)
+            if callback is not None:
+                callback.on_training_start(lead.callback_locals())
             while lead.env_step < end and flag["signum"] is None:
                 step()
                 bar.update(1)
                 row = lead.logger.latest.get("eval")
                 if row is not None and row["env_step"] == lead.env_step:
                     bar.set_postfix(ret=f"{row['return_mean']:.1f}", drop=row["drop"])
+                if callback is not None and not callback.on_step(lead.callback_locals()):
+                    by_callback = lead.env_step < end
+                    break
             stopped = flag["signum"]
-            if stopped is None and lead.env_step % lead.cfg.run.eval_every != 0:
+            if stopped is None and not by_callback and lead.env_step % lead.cfg.run.eval_every:
                 for t in trainers:
                     t.evaluate_now()
     except RunFailed as exc:
@@ -679,7 +717,9 @@ def run_loop(
             + (f" (traceback in {where})" if where else "")
         ) from exc
     for t in trainers:
-        t.finish_run(stopped)
+        t.finish_run(stopped, by_callback and stopped is None)
+    if callback is not None:
+        callback.on_training_end()
     if stopped is not None:
         raise RunInterrupted(stopped, lead.env_step, lead.checkpoint_step)
 

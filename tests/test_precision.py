@@ -76,3 +76,43 @@ def test_fp32_is_the_default_and_bf16_runs_end_to_end(tiny_overrides):
 def test_unknown_precision_is_refused(tiny_overrides):
     with pytest.raises(StqeError, match="precision must be one of fp32, bf16"):
         SAC("Pendulum-v1", precision="fp16", **tiny_overrides)
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).norm() / b.norm().clamp_min(1e-12))
+
+
+def test_bf16_update_equals_fp32_within_tolerance_on_a_fixed_batch(tiny_config):
+    """The stated tolerance of precision="bf16": on a fixed batch from the same weights, the
+    critic and actor losses agree with fp32 to 1 %, every gradient tensor to 10 % and the whole
+    gradient to 5 % (relative L2 error). bf16 keeps 8 bits of mantissa (~0.4 % per rounding);
+    the first layer's weight gradient, a sum over the batch with cancellation, is the least
+    precise (~4-7 % here)."""
+    torch.manual_seed(0)
+    fp32 = _agent(tiny_config, "fp32", "stqe")
+    bf16 = _agent(tiny_config, "bf16", "stqe")
+    bf16.actor.load_state_dict(fp32.actor.state_dict())
+    bf16.critic.load_state_dict(fp32.critic.state_dict())
+    batch, alpha = _batch(256), torch.tensor(0.2)
+    out = {}
+    for name, ag in (("fp32", fp32), ("bf16", bf16)):
+        ag.generator.manual_seed(7)
+        y = ag.critic_target(batch, alpha)
+        with ag._matmuls():
+            q = ag.critic(batch.obs, batch.act)
+        closs = ag.rule.loss(q.float(), y)
+        cgrads = torch.autograd.grad(closs, ag.critic.online_parameters())
+        aloss, _, _ = ag.actor_losses(batch.obs)
+        agrads = torch.autograd.grad(aloss, list(ag.actor.parameters()))
+        out[name] = (closs, cgrads, aloss, agrads)
+    c32, g32, a32, h32 = out["fp32"]
+    c16, g16, a16, h16 = out["bf16"]
+    assert abs(float(c16 - c32)) <= 0.01 * abs(float(c32))
+    assert abs(float(a16 - a32)) <= 0.01 * abs(float(a32)) + 1e-3
+    for grads16, grads32 in ((g16, g32), (h16, h32)):
+        assert max(_rel(x, y) for x, y in zip(grads16, grads32, strict=True)) < 0.10
+        whole = _rel(
+            torch.cat([x.ravel() for x in grads16]), torch.cat([y.ravel() for y in grads32])
+        )
+        assert whole < 0.05
+    assert not all(torch.equal(x, y) for x, y in zip(g16, g32, strict=True))  # really bf16

@@ -310,7 +310,8 @@ def test_killed_run_resumes_and_a_stopped_sweep_continues_exactly(
     st = read_status(run)
     assert st is not None and st["status"] == "interrupted", st
 
-    # the sweep resumes it; Ctrl-C (SIGINT to its process group) stops it with a checkpoint
+    # the sweep resumes it; a SIGINT of the sweep process alone (what Ctrl-C amounts to: the
+    # workers have process groups of their own) stops it with a checkpoint
     argv = ["--algos", "sac", "--seeds", "0", "--out", str(out), "--jobs", "1"]
     argv += ["--no-tensorboard", *tiny]
     sweep_cmd = [sys.executable, "-m", "stqe.experiments.sweep", *argv]
@@ -325,7 +326,7 @@ def test_killed_run_resumes_and_a_stopped_sweep_continues_exactly(
         lambda s: s["status"] == "running" and s["pid"] != killed and s["env_step"] > first,
         "the resumed run's progress",
     )
-    os.killpg(proc.pid, signal.SIGINT)
+    proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
     text = stdout.decode() + stderr.decode()
     assert proc.returncode == 130, text

@@ -8,11 +8,12 @@ runs go on (a ``concurrent.futures.ProcessPoolExecutor`` would mark every pendin
 instead). Torch uses ``max(1, cores // jobs)`` threads per run unless its config sets
 ``threads``.
 
-Stopping: Ctrl-C reaches every process of the terminal's process group, so each running run gets
-its SIGINT itself, writes its checkpoint and reports ``interrupted`` (the trainer handles
-SIGINT/SIGTERM), while idle workers ignore it; the sweep starts nothing more and waits for the
-running runs. SIGTERM of the sweep process alone is forwarded to each running run as one SIGTERM.
-A second Ctrl-C stops the runs at once (each keeps its previous checkpoint).
+Stopping: each worker runs in a process group of its own, so the sweep is the only process that
+signals it: a SIGINT (Ctrl-C, or ``kill -INT`` of the sweep process alone) or SIGTERM of the
+sweep is forwarded once to each running run, which writes its checkpoint and reports
+``interrupted`` (the trainer handles SIGINT/SIGTERM); the sweep starts nothing more and waits for
+the running runs. A second signal is forwarded again and stops the runs at once (each keeps its
+previous checkpoint).
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ def _idle_signals() -> None:
 
 def _worker(conn: Any, threads: int) -> None:
     """A worker process: receives ``run_one`` arguments (None: exit), sends back each result."""
+    with contextlib.suppress(AttributeError, OSError):  # POSIX: signals come from the sweep only
+        os.setpgrp()
     _idle_signals()
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before torch is imported
         os.environ[var] = str(max(1, threads))
@@ -199,15 +202,15 @@ class LocalBackend:
         }
 
     def interrupt(self, signum: int) -> None:
-        """Start nothing more. Ctrl-C (SIGINT) reached every process of the terminal already;
-        another signal is forwarded once to each running run."""
+        """Start nothing more and forward the signal to each running run (the workers are in
+        process groups of their own: a terminal's Ctrl-C reaches only the sweep)."""
         self._stopping = True
         self._queue.clear()
         for w in self._workers:
             if w.key is None:
                 with contextlib.suppress(BrokenPipeError, OSError):
                     w.conn.send(None)
-            elif signum != signal.SIGINT:
+            else:
                 with contextlib.suppress(ProcessLookupError, TypeError):
                     os.kill(w.proc.pid, signum)
 

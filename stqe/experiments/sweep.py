@@ -406,15 +406,22 @@ class Sweep:
                     self._poll(backend.in_flight())
                     self._show()
                 except KeyboardInterrupt as exc:
+                    signum = getattr(exc, "signum", signal.SIGINT)
                     if stopped is None:
-                        stopped = getattr(exc, "signum", signal.SIGINT)
+                        stopped = signum
                         self.progress.close()
                         print(
                             f"stqe sweep: stopping on {signal.Signals(stopped).name}: the "
                             "running runs write their checkpoints ...",
                             file=sys.stderr,
                         )
-                        backend.interrupt(stopped)
+                    else:
+                        print(
+                            "stqe sweep: second signal: the running runs stop at once (each "
+                            "keeps its previous checkpoint)",
+                            file=sys.stderr,
+                        )
+                    backend.interrupt(signum)
         finally:
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
