@@ -49,23 +49,25 @@ def _add_field(group: argparse._ArgumentGroup, f: dataclasses.Field[Any], defaul
     group.add_argument(flag, type=_none_or(base) if "None" in ann else base, **kw)
 
 
-def _peek_algo(argv: list[str]) -> str:
-    """The --algo value on the command line (so --help can show that preset's defaults)."""
+def _peek(argv: list[str], flag: str, default: str) -> str:
+    """A flag's value on the command line (so --help can show that preset's values on that
+    env before the full parse)."""
     for i, tok in enumerate(argv):
-        if tok == "--algo" and i + 1 < len(argv):
+        if tok == flag and i + 1 < len(argv):
             return argv[i + 1]
-        if tok.startswith("--algo="):
+        if tok.startswith(flag + "="):
             return tok.split("=", 1)[1]
-    return "stqe"
+    return default
 
 
-def build_parser(algo: str = "stqe") -> argparse.ArgumentParser:
-    """The CLI; ``train --help`` shows the defaults of the preset ``algo`` on Pendulum-v1."""
+def build_parser(algo: str = "stqe", env: str = "Pendulum-v1") -> argparse.ArgumentParser:
+    """The CLI; ``train --help`` shows the values of the preset ``algo`` on ``env`` (its
+    per-environment hyperparameters included, stqe/hyperparams/)."""
     from stqe.presets import make_config
 
     try:
-        shown = make_config(algo)
-    except StqeError:  # an unknown --algo is reported by cmd_train
+        shown = make_config(algo, env)
+    except StqeError:  # an unknown --algo (or a bad value) is reported by cmd_train
         shown = make_config("stqe")
     p = argparse.ArgumentParser(
         prog="stqe",
@@ -98,7 +100,9 @@ def build_parser(algo: str = "stqe") -> argparse.ArgumentParser:
         "--steps, --device, --threads and --no-progress may be given with it",
     )
     for sec, typ in SECTIONS.items():
-        g = t.add_argument_group(f"{sec} options (defaults: the {shown.algo} preset)")
+        g = t.add_argument_group(
+            f"{sec} options (defaults: the {shown.algo} preset on {shown.run.env})"
+        )
         for f in dataclasses.fields(typ):
             _add_field(g, f, getattr(getattr(shown, sec), f.name))
 
@@ -433,7 +437,8 @@ def main(argv: list[str] | None = None) -> int:
         from stqe.runtime import flush_denormals
 
         flush_denormals()  # before anything starts torch's thread pool (runtime.py)
-    args = build_parser(_peek_algo(argv)).parse_args(argv)
+    args = build_parser(_peek(argv, "--algo", "stqe"), _peek(argv, "--env", "Pendulum-v1"))
+    args = args.parse_args(argv)
     try:
         commands = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot}
         return commands[args.command](args) if args.command in commands else args.func(args)

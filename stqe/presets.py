@@ -12,6 +12,10 @@ biases; a stated deviation).
 
 from __future__ import annotations
 
+import copy
+import functools
+import sys
+from importlib import resources
 from typing import Any
 
 from stqe.config import Config, apply_overrides
@@ -71,15 +75,22 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 ALIASES = {"acc_tqc": "acc-tqc", "acctqc": "acc-tqc"}
 
-# Per-environment overrides (applied after the preset, before the user's).
-ENV_OVERRIDES: dict[tuple[str, str], dict[str, Any]] = {
-    # Pendulum is a 3-d task: 2×256 critics suffice and are ~6× cheaper than 3×512 (allowed by
-    # the TQC issue, stated here and in docs/algorithms/tqc.md).
-    ("tqc", "Pendulum-v1"): dict(critic_hidden=[256, 256]),
-    # Pendulum runs are 20k steps long, so ACC's 25k start would never fire; calibrate from the
-    # end of the 5000-step warm-up as STQE does (stated deviation from ACC's default).
-    ("acc-tqc", "Pendulum-v1"): dict(critic_hidden=[256, 256], calib_start=5000),
-}
+
+def env_overrides(algo: str, env: str) -> dict[str, Any]:
+    """The per-environment hyperparameters of preset ``algo`` for ``env`` (a copy), from the
+    package data file ``stqe/hyperparams/ALGO.toml`` (one table per env id, RL Zoo style, each
+    value with its source); ``{}`` for an env the file does not list."""
+    return copy.deepcopy(_env_tables(algo).get(env, {}))
+
+
+@functools.cache
+def _env_tables(algo: str) -> dict[str, dict[str, Any]]:
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+    text = resources.files("stqe").joinpath("hyperparams", f"{algo}.toml").read_text()
+    return tomllib.loads(text)
 
 
 def canonical(algo: str) -> str:
@@ -97,6 +108,6 @@ def make_config(algo: str, env: str | None = None, **overrides: Any) -> Config:
     apply_overrides(cfg, PRESETS[name])
     if env is not None:
         cfg.run.env = env
-    apply_overrides(cfg, ENV_OVERRIDES.get((name, cfg.run.env), {}))
+    apply_overrides(cfg, env_overrides(name, cfg.run.env))
     apply_overrides(cfg, overrides)
     return cfg
