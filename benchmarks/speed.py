@@ -185,10 +185,12 @@ def env_steps(a: argparse.Namespace, peak: float, peak16: float) -> dict[str, di
                 t.agent.update = functools.partial(  # type: ignore[method-assign]
                     loop.env_update, utd=utd, rule=rule, drop=drop
                 )
-            while t.env_step < cfg.run.warmup:
+            while t.env_step < cfg.run.warmup - 1:
                 t.step()
+            assert t.agent.grad_steps == 0
             t0 = time.perf_counter()
-            t.step()  # the first update (compiles, if asked to)
+            t.step()  # stores the warmup-th transition: the first update (and the compile)
+            assert t.agent.grad_steps == utd
             compile_s[name] = time.perf_counter() - t0
             for _ in range(5):
                 t.step()
