@@ -171,6 +171,59 @@ class Algorithm:
         res = evaluate(self.agent, env, seeds, episode_cap(env, r.eval_max_steps))
         return res.mean, res.std
 
+    def record_video(
+        self,
+        video_dir: str | os.PathLike[str],
+        episodes: int = 1,
+        seed: int | None = None,
+        name_prefix: str | None = None,
+    ) -> tuple[list[Path], float]:
+        """Record deterministic evaluation episodes as MP4 files in ``video_dir`` (Gymnasium's
+        ``RecordVideo`` on a fresh ``render_mode="rgb_array"`` instance of the run's env id,
+        start states from the evaluation stream of ``seed``); returns the files and the mean
+        return. Needs the ``video`` extra (moviepy; pygame renders the classic-control tasks)."""
+        import gymnasium as gym
+        from gymnasium.wrappers import RecordVideo
+
+        from stqe.envs import make_env
+        from stqe.evaluation import episode_cap, evaluate
+        from stqe.seeding import eval_seeds
+
+        episodes = as_int(episodes, "episodes")
+        if episodes < 1:
+            raise StqeError(f"episodes must be a positive integer, got {episodes}")
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise StqeError("recording video needs moviepy: pip install 'stqe[video]'") from None
+        env_id, r = self.config.run.env, self.config.run
+        if not is_registered(env_id):
+            raise StqeError(
+                f"cannot record video of '{env_id}': it is not a registered Gymnasium id "
+                "(record a user env with gymnasium.wrappers.RecordVideo yourself)"
+            )
+        out = Path(video_dir)
+        prefix = name_prefix or f"{self.config.algo}_{env_id.replace('/', '-')}"
+        try:
+            raw = gym.make(env_id, render_mode="rgb_array")
+        except Exception as exc:
+            raise StqeError(
+                f"cannot render '{env_id}' as rgb_array ({type(exc).__name__}: {exc}); its "
+                "renderer may need an extra (pygame for classic control, mujoco for MuJoCo)"
+            ) from None
+        rec = RecordVideo(
+            raw, str(out), episode_trigger=lambda _: True, name_prefix=prefix, disable_logger=True
+        )
+        env = make_env(rec)
+        try:
+            seeds = eval_seeds(r.seed if seed is None else as_int(seed, "seed"), episodes)
+            res = evaluate(self.agent, env, seeds, episode_cap(env, r.eval_max_steps))
+        except (ImportError, gym.error.DependencyNotInstalled) as exc:
+            raise StqeError(f"cannot render '{env_id}': {exc}") from None
+        finally:
+            env.close()
+        return sorted(out.glob(f"{prefix}-episode-*.mp4")), res.mean
+
     def close(self) -> None:
         """Close the logs and release the run directory (also done when the object is freed)."""
         self.trainer.close()

@@ -109,6 +109,13 @@ def build_parser(algo: str = "stqe", env: str = "Pendulum-v1") -> argparse.Argum
     e = sub.add_parser("eval", help="evaluate a trained run with deterministic episodes")
     e.add_argument("run_dir", help="run directory (or a model / checkpoint .pt file)")
     e.add_argument("--episodes", type=int, default=10)
+    e.add_argument(
+        "--video",
+        metavar="DIR",
+        default=None,
+        help="also record the episodes as MP4 files in DIR (Gymnasium RecordVideo; needs "
+        "pip install 'stqe[video]')",
+    )
     e.add_argument("--device", default="auto")
     e.add_argument(
         "--env",
@@ -223,15 +230,11 @@ def _train_seeds(args: argparse.Namespace, algo: str, overrides: dict[str, Any])
 
 def _resume_group(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     """--resume DIR DIR ...: the seeds of one group continue together from their checkpoints."""
-    from stqe.checkpoint import CHECKPOINT_FILE, save_json
+    from stqe.checkpoint import CHECKPOINT_FILE
     from stqe.multiseed import SeedGroupTrainer
     from stqe.status import read_status
-    from stqe.trainer import Trainer, prepare_run_dir
 
-    extra = sorted(set(overrides) - RESUME_FLAGS)
-    if extra or args.name is not None:
-        bad = ", ".join("--" + k.replace("_", "-") for k in extra or ["name"])
-        raise StqeError(f"{bad} cannot be given with --resume: a run's config is fixed")
+    _check_resume_flags(args, overrides)
     dirs = [Path(d) for d in args.resume]
     for d in dirs:
         if not (d / CHECKPOINT_FILE).is_file():
@@ -243,16 +246,7 @@ def _resume_group(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     trainers = []
     try:
         for d in dirs:
-            t = Trainer.resume(d, device=overrides.get("device"))
-            trainers.append(t)
-            if "threads" in overrides:
-                t.cfg.run.threads = overrides["threads"]
-            steps = overrides.get("steps", t.cfg.run.steps)
-            if steps < t.env_step:
-                raise StqeError(f"--steps {steps} is below {d}'s checkpoint at {t.env_step}")
-            if steps != t.cfg.run.steps:
-                t.cfg.run.steps = steps
-                save_json(t.cfg.to_dict(), prepare_run_dir(d) / "config.json")
+            trainers.append(_resumed(d, overrides))
         group = SeedGroupTrainer(trainers)
     except BaseException:
         for t in trainers:
@@ -270,12 +264,7 @@ def _resume_group(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     return _run(group, steps, args.no_progress)
 
 
-def _resume(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
-    from stqe.checkpoint import CHECKPOINT_FILE, save_json
-    from stqe.status import read_status
-    from stqe.trainer import Trainer, prepare_run_dir
-
-    run_dir = Path(args.resume)
+def _check_resume_flags(args: argparse.Namespace, overrides: dict[str, Any]) -> None:
     extra = sorted(set(overrides) - RESUME_FLAGS)
     if extra or args.name is not None:
         bad = ", ".join("--" + k.replace("_", "-") for k in extra or ["name"])
@@ -283,6 +272,37 @@ def _resume(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
             f"{bad} cannot be given with --resume: a run's config is fixed (only --steps, "
             "--device, --threads); start a new run to change it"
         )
+
+
+def _resumed(run_dir: Path, overrides: dict[str, Any]) -> Any:
+    """``Trainer.resume`` of ``run_dir`` with the command's --threads and --steps (a new
+    --steps is written to its config.json)."""
+    from stqe.checkpoint import save_json
+    from stqe.trainer import Trainer, prepare_run_dir
+
+    trainer = Trainer.resume(run_dir, device=overrides.get("device"))
+    cfg = trainer.cfg
+    if "threads" in overrides:
+        cfg.run.threads = overrides["threads"]
+    steps = overrides.get("steps", cfg.run.steps)
+    if steps < trainer.env_step:
+        trainer.close()
+        raise StqeError(
+            f"--steps {steps} is below the checkpoint's env step {trainer.env_step} in "
+            f"{run_dir}; give a larger --steps"
+        )
+    if steps != cfg.run.steps:
+        cfg.run.steps = steps
+        save_json(cfg.to_dict(), prepare_run_dir(run_dir) / "config.json")
+    return trainer
+
+
+def _resume(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    from stqe.checkpoint import CHECKPOINT_FILE
+    from stqe.status import read_status
+
+    run_dir = Path(args.resume)
+    _check_resume_flags(args, overrides)
     if not (run_dir / "config.json").is_file():
         raise StqeError(f"'{run_dir}' is not a run directory (no config.json) to resume")
     status = read_status(run_dir) or {}
@@ -290,19 +310,8 @@ def _resume(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
         raise StqeError(f"'{run_dir}' is still running in another process (status.json)")
     if not (run_dir / CHECKPOINT_FILE).is_file():
         return _restart(args, run_dir, overrides)
-    trainer = Trainer.resume(run_dir, device=overrides.get("device"))
-    cfg = trainer.cfg
-    if "threads" in overrides:
-        cfg.run.threads = overrides["threads"]
-    steps = overrides.get("steps", cfg.run.steps)
-    if steps < trainer.env_step:
-        raise StqeError(
-            f"--steps {steps} is below the checkpoint's env step {trainer.env_step}; give a "
-            "larger --steps"
-        )
-    if steps != cfg.run.steps:
-        cfg.run.steps = steps
-        save_json(cfg.to_dict(), prepare_run_dir(run_dir) / "config.json")
+    trainer = _resumed(run_dir, overrides)
+    cfg, steps = trainer.cfg, trainer.cfg.run.steps
     if trainer.env_step >= steps and status.get("status") == "finished":
         print(f"stqe: {run_dir} already finished at env step {trainer.env_step}; nothing to do")
         return 0
@@ -386,10 +395,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if run.is_dir() and (run / "model.pt").is_file() and (st or {}).get("status") == "finished":
         target = run / "model.pt"  # the final weights (checkpoint.pt: the last episode end)
     model = load(target, env=args.env, device=args.device)
+    videos: list[Path] = []
     try:
         mean, std = model.evaluate(args.episodes, seed=args.seed)
+        if args.video is not None:
+            videos, _ = model.record_video(args.video, args.episodes, seed=args.seed)
     finally:
         model.close()
+    for v in videos:
+        print(v)
     state = ""
     if st is not None and st.get("status") != "finished":
         state = (

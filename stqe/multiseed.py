@@ -91,21 +91,27 @@ class _Stacked:
         self.opt.zero_grad(set_to_none=True)
 
 
+def check_group(agents: list[Agent]) -> None:
+    """The agents can form a group: one config but the seed, no ``compile``."""
+    if not agents:
+        raise StqeError("a seed group needs at least one agent")
+    a0 = agents[0]
+    for a in agents[1:]:
+        if _config_without_seed(a) != _config_without_seed(a0):
+            raise StqeError("the runs of a seed group must share one config but the seed")
+    if a0.cfg.optim.compile:
+        raise StqeError(
+            "compile is not supported with several seeds in one process yet; drop --compile "
+            "or train the seeds one by one"
+        )
+
+
 class SeedGroup:
     """The batched update of S agents of one config (see the module docstring)."""
 
     def __init__(self, agents: list[Agent]) -> None:
-        if not agents:
-            raise StqeError("a seed group needs at least one agent")
+        check_group(agents)
         a0 = agents[0]
-        for a in agents[1:]:
-            if _config_without_seed(a) != _config_without_seed(a0):
-                raise StqeError("the runs of a seed group must share one config but the seed")
-        if a0.cfg.optim.compile:
-            raise StqeError(
-                "compile is not supported with several seeds in one process yet; drop --compile "
-                "or train the seeds one by one"
-            )
         self.agents, self.cfg, self.device = agents, a0.cfg, a0.device
         self.S, self.E = len(agents), a0.cfg.critic.ensemble_size
         lr = a0.cfg.optim.lr
@@ -234,29 +240,39 @@ class SeedGroup:
 
 class SeedGroupTrainer:
     """Trainers of one config and S seeds stepped in lock-step, updates batched by a
-    ``SeedGroup``; each trainer keeps its own env, buffer, logs and run directory."""
+    ``SeedGroup``; each trainer keeps its own env, buffer, logs and run directory.
+
+    Resumed runs may stand at different env steps: a checkpoint holds an episode end, and with
+    episodes of different lengths the seeds' last episode ends differ. Until they are level,
+    ``step`` advances only the seeds that lag, each with its own single-run update (which a
+    group update reproduces), then the group forms and steps them together; so a group resumed
+    from any set of checkpoints continues as the uninterrupted runs would."""
 
     def __init__(self, trainers: list[Any]) -> None:
-        steps = {t.env_step for t in trainers}
-        if len(steps) != 1:
-            listing = ", ".join(f"{t.run_dir}: {t.env_step}" for t in trainers)
-            raise StqeError(
-                f"the runs are at different env steps ({listing}); a seed group steps them "
-                "together: resume each one alone with `stqe train --resume DIR`"
-            )
+        check_group([t.agent for t in trainers])
         self.trainers = trainers
-        self.group = SeedGroup([t.agent for t in trainers])
+        self.group: SeedGroup | None = None
 
     @property
     def env_step(self) -> int:
-        return int(self.trainers[0].env_step)
+        """The env step of the seed furthest behind."""
+        return int(min(t.env_step for t in self.trainers))
 
     def step(self) -> None:
-        """One env step of every seed; the updates of all of them in one batched pass."""
+        """One env step of every seed, the updates in one batched pass (or, while the seeds
+        are not level, one single-run step of each seed that lags)."""
+        lead = max(t.env_step for t in self.trainers)
+        lagging = [t for t in self.trainers if t.env_step < lead]
+        if lagging:
+            for t in lagging:
+                t.step()
+            return
         due = [t.env_part() for t in self.trainers]
         if any(due):
             if not all(due):
                 raise StqeError("the seeds of a group fell out of lock-step (replay sizes differ)")
+            if self.group is None:  # the agents' tensors become slices of the group's
+                self.group = SeedGroup([t.agent for t in self.trainers])
             metrics = self.group.update([t.replay for t in self.trainers])
             for t, m in zip(self.trainers, metrics, strict=True):
                 t.take_metrics(m)

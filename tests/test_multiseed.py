@@ -163,8 +163,14 @@ def test_cli_seeds_writes_single_run_directories_that_resume(tmp_path):
     rc, _, err = _cli("train", "--resume", str(dirs[0]), "--steps", "600", "--no-progress")
     assert rc == 0, err
     assert json.loads((dirs[0] / "status.json").read_text())["env_step"] == 600
+    # checkpoints at 600 and 400: the lagging seed catches up alone, then they step together
     rc, _, err = _cli("train", "--resume", str(dirs[0]), str(dirs[1]), "--steps", "800")
-    assert rc == 2 and "different env steps" in err
+    assert rc == 0, err
+    for d in dirs:
+        status = json.loads((d / "status.json").read_text())
+        assert (status["status"], status["env_step"]) == ("finished", 800)
+        rows = (d / "eval.csv").read_text().splitlines()
+        assert rows[-1].startswith("800,")
 
 
 def test_cli_seeds_bad_input(tmp_path):
@@ -187,3 +193,33 @@ def test_api_train_seeds_returns_loadable_runs(tmp_path, tiny_overrides):
         assert model.predict(np.zeros(OBS, np.float32))[0].shape == (ACT,)
     with pytest.raises(StqeError, match="seeds="):
         stqe.train_seeds("aqe", [0], out=tmp_path, seed=1)
+
+
+def _logs(path: Path, name: str) -> list[dict[str, str]]:
+    import csv
+
+    clock = {"wall_time", "env_steps_per_s", "grad_updates_per_s"}
+    with (path / name).open() as f:
+        return [{k: v for k, v in row.items() if k not in clock} for row in csv.DictReader(f)]
+
+
+def test_group_resumed_from_uneven_checkpoints_writes_the_single_runs_logs(tmp_path):
+    """SAC seeds 0 and 1: as single runs to 800 steps, and as a group stopped at 300, seed 0
+    continued alone to 600, then both resumed together to 800 (seed 1 catches up from its
+    checkpoint at 200 alone, then the group forms). Same eval.csv and train.csv."""
+    flags = [*TINY_FLAGS, "--algo", "sac", "--ensemble-size", "2"]
+    for s in (0, 1):
+        rc, _, err = _cli("train", "--seed", str(s), "--steps", "800", "--out",
+                          str(tmp_path / "single"), *flags)  # fmt: skip
+        assert rc == 0, err
+    group = tmp_path / "group"
+    rc, _, err = _cli("train", "--seeds", "0,1", "--steps", "300", "--out", str(group), *flags)
+    assert rc == 0, err
+    g0, g1 = (group / f"sac_Pendulum-v1_s{s}" for s in (0, 1))
+    assert _cli("train", "--resume", str(g0), "--steps", "600", "--no-progress")[0] == 0
+    rc, _, err = _cli("train", "--resume", str(g0), str(g1), "--steps", "800", "--no-progress")
+    assert rc == 0, err
+    for s, g in ((0, g0), (1, g1)):
+        ref = tmp_path / "single" / f"sac_Pendulum-v1_s{s}"
+        for name in ("eval.csv", "train.csv"):
+            assert _logs(g, name) == _logs(ref, name), (s, name)
