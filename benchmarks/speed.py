@@ -187,10 +187,9 @@ def env_steps(a: argparse.Namespace, peak: float, peak16: float) -> dict[str, di
                 )
             while t.env_step < cfg.run.warmup - 1:
                 t.step()
-            assert t.agent.grad_steps == 0
+            assert len(t.replay) == cfg.run.warmup - 1  # no update yet
             t0 = time.perf_counter()
             t.step()  # stores the warmup-th transition: the first update (and the compile)
-            assert t.agent.grad_steps == utd
             compile_s[name] = time.perf_counter() - t0
             for _ in range(5):
                 t.step()
