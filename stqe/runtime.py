@@ -11,7 +11,8 @@ the subnormal range (below 1.2e-38) before it reaches zero, and x86 cores take a
 assist on every subnormal operand. With a few percent of such entries the fused Adam step of a
 10-member critic took 1.8 ms instead of 0.34 ms. ``configure_cpu`` turns on flush-to-zero and
 denormals-are-zero (what TensorFlow does on its CPU threads), so subnormals read and write as 0;
-values that small (|x| < 1.2e-38) have no effect on a network whose weights are ~1e-2. The flag
+values that small (|x| < 1.2e-38) have no effect on a network whose weights are ~1e-2 (STQE
+runs on Pendulum evaluated bit-identically with and without the flush). The flag
 is per thread and torch's intra-op threads inherit it only when they are created, so it is set
 before ``torch.set_num_threads``; a process that already ran parallel torch ops keeps subnormal
 arithmetic on its existing worker threads (slower, same results to ~1e-38). Set
