@@ -38,11 +38,7 @@ class EnsembleLinear(nn.Module):
         w, b = self.weight, self.bias
         if members is not None:
             w, b = w.index_select(0, members), b.index_select(0, members)
-        if x.dim() == 2:
-            # Shared input (B, in): broadcast as a stride-0 view, no copy -> (E', B, in)
-            x = x.expand(w.shape[0], *x.shape)
-        # x: (E', B, in), w: (E', in, out), b: (E', 1, out) -> (E', B, out)
-        return torch.baddbmm(b, x, w)
+        return ensemble_mlp(x, [(w, b)])  # one layer: the shared baddbmm, no ReLU
 
 
 def ensemble_mlp(x: Tensor, layers: list[tuple[Tensor, Tensor]]) -> Tensor:
