@@ -198,27 +198,21 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _train_seeds(args: argparse.Namespace, algo: str, overrides: dict[str, Any]) -> int:
     """--seeds: one trainer and run directory per seed, stepped as one group."""
     from stqe.experiments.spec import parse_seeds
-    from stqe.multiseed import SeedGroupTrainer
-    from stqe.presets import make_config
-    from stqe.trainer import Trainer
+    from stqe.multiseed import seed_group
 
     if "seed" in overrides:
         raise StqeError("give either --seed or --seeds, not both")
     seeds = parse_seeds(args.seeds, "--seeds")
     prefix = _check_name(args.name) if args.name is not None else None
     env = overrides.pop("env", "Pendulum-v1")
-    trainers = []
-    try:
-        for seed in seeds:
-            cfg = make_config(algo, env, **overrides, seed=seed)
-            name = f"{prefix or algo + '_' + cfg.run.env.replace('/', '-')}_s{seed}"
-            run_dir = _unique_dir(Path(args.out), name)
-            trainers.append(Trainer(cfg, run_dir=run_dir, check_length=True))
-        group = SeedGroupTrainer(trainers)
-    except BaseException:
-        for t in trainers:
-            t.close()
-        raise
+    group = seed_group(
+        algo,
+        env,
+        seeds,
+        lambda name, seed: _unique_dir(Path(args.out), f"{prefix}_s{seed}" if prefix else name),
+        overrides,
+    )
+    trainers = group.trainers
     print(
         f"stqe: training {algo} on {trainers[0].cfg.run.env} for {trainers[0].cfg.run.steps} "
         f"steps, seeds {','.join(map(str, seeds))} in one process -> "

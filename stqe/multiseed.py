@@ -290,6 +290,31 @@ class SeedGroupTrainer:
             t.close()
 
 
+def seed_group(
+    algo: str,
+    env: str,
+    seeds: list[int],
+    run_dir: Callable[[str, int], Path],
+    overrides: dict[str, Any],
+) -> SeedGroupTrainer:
+    """A group of fresh trainers, one per seed, in ``run_dir(default_name, seed)``
+    (default name ``ALGO_ENV_sSEED``); trainers already built are closed if one fails."""
+    from stqe.presets import make_config
+    from stqe.trainer import Trainer
+
+    trainers: list[Trainer] = []
+    try:
+        for seed in seeds:
+            cfg = make_config(algo, env, **overrides, seed=seed)
+            name = f"{algo}_{cfg.run.env.replace('/', '-')}_s{seed}"
+            trainers.append(Trainer(cfg, run_dir=run_dir(name, seed), check_length=True))
+        return SeedGroupTrainer(trainers)
+    except BaseException:
+        for t in trainers:
+            t.close()
+        raise
+
+
 def train_seeds(
     algo: str,
     seeds: Sequence[int] | str,
@@ -304,23 +329,16 @@ def train_seeds(
     them (``stqe.load(path)`` gives each model). ``seeds``: a list or a string like ``"0-4"``.
     """
     from stqe.experiments.spec import parse_seeds
-    from stqe.presets import canonical, make_config
-    from stqe.trainer import Trainer
+    from stqe.presets import canonical
 
     if "seed" in overrides:
         raise StqeError("give seeds=..., not seed=, to train_seeds")
-    name = canonical(algo)
-    trainers: list[Trainer] = []
+    chosen = parse_seeds(list(seeds) if not isinstance(seeds, str) else seeds)
+    group = seed_group(canonical(algo), env, chosen, lambda name, _: Path(out) / name, overrides)
     try:
-        for seed in parse_seeds(list(seeds) if not isinstance(seeds, str) else seeds):
-            cfg = make_config(name, env, **overrides, seed=seed)
-            run_dir = Path(out) / f"{name}_{cfg.run.env.replace('/', '-')}_s{seed}"
-            trainers.append(Trainer(cfg, run_dir=run_dir, check_length=True))
-        group = SeedGroupTrainer(trainers)
-        group.run_until(trainers[0].cfg.run.steps, progress_bar)
-        for t in trainers:
+        group.run_until(group.trainers[0].cfg.run.steps, progress_bar)
+        for t in group.trainers:
             t.finish()
     finally:
-        for t in trainers:
-            t.close()
-    return [Path(t.run_dir) for t in trainers]
+        group.close()
+    return [Path(t.run_dir) for t in group.trainers]
