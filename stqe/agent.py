@@ -24,6 +24,15 @@ from stqe.replay import Batch, ReplayBuffer
 from stqe.rules import DropRule, Rule, build_rule
 
 
+def make_agent(cfg: Config, spaces: Any, device: torch.device) -> Agent:
+    """The agent for an env's :class:`stqe.envs.Spaces`: Box or Discrete actions."""
+    if spaces.discrete:
+        from stqe.discrete import DiscreteAgent
+
+        return DiscreteAgent(cfg, spaces.obs_dim, spaces.act_dim, device)
+    return Agent(cfg, spaces.obs_dim, spaces.act_dim, device)
+
+
 def make_adam(params: list[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
     """Adam with the fused kernel where this torch build offers it, else the foreach one."""
     try:
@@ -33,16 +42,20 @@ def make_adam(params: list[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
 
 
 class Agent:
-    """Ensemble actor-critic; ``update`` runs one env step's worth of gradient steps."""
+    """Ensemble actor-critic; ``update`` runs one env step's worth of gradient steps.
+
+    Box actions: a tanh-Gaussian actor and critics of (s, a). Discrete actions are the subclass
+    ``stqe.discrete.DiscreteAgent`` (its own actor and per-action critic head, same rules)."""
+
+    discrete = False
 
     def __init__(self, cfg: Config, obs_dim: int, act_dim: int, device: torch.device) -> None:
         self.cfg, self.device = cfg, device
-        res = resolve(cfg, act_dim)
+        res = resolve(cfg, act_dim, self.discrete)
         c, t, o = cfg.critic, cfg.target, cfg.optim
-        self.actor = TanhGaussianActor(obs_dim, act_dim, list(o.actor_hidden)).to(device)
-        self.critic = EnsembleCritic(
-            obs_dim, act_dim, c.ensemble_size, c.outputs, list(c.critic_hidden)
-        ).to(device)
+        self.actor, self.critic = self._networks(obs_dim, act_dim)
+        self.actor.to(device)
+        self.critic.to(device)
         self.log_alpha = torch.tensor(math.log(o.init_alpha), device=device, requires_grad=True)
         self.target_entropy = res.target_entropy
         drop = total_drop(cfg, res.knob_init if cfg.calibrator.calibrate else t.drop)
@@ -72,10 +85,18 @@ class Agent:
             self.tracker = ReturnTracker(o.gamma, k.calib_include_warmup)
             self.schedule = Schedule(k.calib_interval, k.calib_interval_unit, k.calib_start)
 
+    def _networks(self, obs_dim: int, act_dim: int) -> tuple[Any, Any]:
+        """(actor, critic) for this action space."""
+        c, o = self.cfg.critic, self.cfg.optim
+        actor = TanhGaussianActor(obs_dim, act_dim, list(o.actor_hidden))
+        critic = EnsembleCritic(obs_dim, act_dim, c.ensemble_size, c.outputs, list(c.critic_hidden))
+        return actor, critic
+
     # ----------------------------------------------------------------------------------- acting
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        """Action in [−1, 1] for one observation (or a batch)."""
+        """Action in [−1, 1] (a Box) or an action index (Discrete) for one observation (or a
+        batch)."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
         single = x.dim() == 1
         x = x.unsqueeze(0) if single else x
@@ -126,7 +147,7 @@ class Agent:
         """One gradient step on all members, then the Polyak update; returns (loss, mean Q)."""
         y = self.critic_target(batch, alpha)
         with self._matmuls():
-            q = self._online_net(torch.cat([batch.obs, batch.act], dim=-1))  # (E, B, K)
+            q = self._online_q(batch)  # (E, B, K)
         loss = self.rule.loss(q.float(), y)  # the loss and its reductions in fp32
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -135,8 +156,13 @@ class Agent:
         self.grad_steps += 1
         return loss.detach(), q.detach().mean()
 
+    def _online_q(self, batch: Batch) -> Tensor:
+        """Online values at the batch's actions (E, B, K), through the (compiled) network."""
+        return self._online_net(torch.cat([batch.obs, batch.act], dim=-1))
+
     def actor_losses(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(actor loss, α loss, log π) with the critic frozen (no critic gradients)."""
+        """(actor loss, α loss, log π (B, 1)) with the critic frozen (no critic gradients);
+        log π's mean is the negative entropy estimate."""
         self.critic.online.requires_grad_(False)
         try:
             with self._matmuls():
@@ -197,12 +223,16 @@ class Agent:
         ``all``: mean of every output (§6.2 default); ``kept``: mean of the undropped ones."""
         out = []
         for s in range(0, obs.shape[0], 8192):
-            q = self.critic(obs[s : s + 8192], act[s : s + 8192])  # (E, n, K)
+            q = self._q_at(obs[s : s + 8192], act[s : s + 8192])  # (E, n, K)
             if estimator == "kept" and isinstance(self.rule, DropRule):
                 out.append(self.rule.kept_sorted(q).mean(dim=1))
             else:
                 out.append(q.mean(dim=(0, 2)))
         return torch.cat(out)
+
+    def _q_at(self, obs: Tensor, act: Tensor) -> Tensor:
+        """Online values (E, N, K) at given (s, a) pairs."""
+        return self.critic(obs, act)
 
     def maybe_calibrate(self, env_step: int, replay: ReplayBuffer) -> CalibrationRecord | None:
         """At an episode end: run the ACC update if it is due (§6.2 cadence), then prune."""

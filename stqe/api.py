@@ -82,7 +82,8 @@ class Algorithm:
         self, observation: np.ndarray, deterministic: bool = True
     ) -> tuple[np.ndarray, None]:
         """Action in the environment's own bounds for one observation (or a batch), and
-        ``None`` (SB3's recurrent-state slot)."""
+        ``None`` (SB3's recurrent-state slot). Discrete envs get integer actions (the env's own
+        numbering, ``start`` included): the most probable one when ``deterministic``."""
         t = self.trainer
         try:
             obs = np.asarray(observation, dtype=np.float32)
@@ -101,7 +102,11 @@ class Algorithm:
                 f"predict: observation has shape {obs.shape}, expected {shape} or (n, "
                 f"{', '.join(map(str, shape))}) for a batch"
             )
-        a = self.agent.act(flat, deterministic=deterministic).astype(np.float64)
+        a = self.agent.act(flat, deterministic=deterministic)
+        if t.spaces.discrete:  # indices 0..n−1 -> the env's own actions start..start+n−1
+            idx = a.astype(np.int64) + t.action_start
+            return (idx[0] if single else idx), None
+        a = a.astype(np.float64)
         act = t.action_low + (a + 1.0) * 0.5 * (t.action_high - t.action_low)
         act = np.clip(act, t.action_low, t.action_high).astype(np.float32)
         return (act[0] if single else act), None
@@ -235,18 +240,18 @@ def _title(preset: str) -> str:
 
 def _check_env_matches(env: EnvSpec, data: dict[str, Any], file: Path) -> None:
     """Refuse an env whose spaces differ from the ones the file was trained on."""
-    from stqe.envs import check_spaces, make_env
+    from stqe.envs import check_spaces, make_env, stored_spaces
 
     probe = make_env(env if not isinstance(env, Env) else copy.deepcopy(env))
     try:
-        dims = check_spaces(probe)
+        have = check_spaces(probe)
     finally:
         probe.close()
-    want = (data["obs_dim"], data["act_dim"])
-    if dims != want:
+    want = stored_spaces(data)
+    if have != want:
         raise StqeError(
-            f"env {env_name(env)} has observation/action dims {dims[0]}/{dims[1]}, but "
-            f"'{file}' was trained with {want[0]}/{want[1]}"
+            f"env {env_name(env)} has {have.describe()}, but '{file}' was trained with "
+            f"{want.describe()}"
         )
 
 

@@ -271,18 +271,18 @@ class CheckpointCallback(BaseCallback):
 
 
 class _Prepared:
-    """A user's evaluation env wrapped like the training env (actions rescaled from [−1, 1]),
-    with spaces checked against the model's."""
+    """A user's evaluation env wrapped like the training env (Box actions rescaled from
+    [−1, 1]), with spaces checked against the model's."""
 
     def __init__(self, spec: Any, trainer: Any) -> None:
         from stqe.envs import check_spaces, make_env
 
         self.env = make_env(spec)
-        dims = check_spaces(self.env)
-        if dims != (trainer.obs_dim, trainer.act_dim):
+        have = check_spaces(self.env)
+        if have != trainer.spaces:
             raise StqeError(
-                f"EvalCallback: eval_env has observation/action dims {dims[0]}/{dims[1]}, the "
-                f"model was built for {trainer.obs_dim}/{trainer.act_dim}"
+                f"EvalCallback: eval_env has {have.describe()}, the model was built for "
+                f"{trainer.spaces.describe()}"
             )
 
 

@@ -111,7 +111,17 @@ class OptimConfig:
     tau: float = _f(0.005, "Polyak coefficient of the target critic (after every critic step)")
     utd: int = _f(1, "G: critic updates per environment step, each on a fresh minibatch")
     init_alpha: float = _f(1.0, "initial entropy temperature (log alpha = log of this)")
-    target_entropy: float | None = _f(None, "target entropy; None: -dim(A)")
+    target_entropy: float | None = _f(
+        None,
+        "target entropy; None: -dim(A) for Box actions, target_entropy_scale*log(n) for n "
+        "discrete actions",
+    )
+    target_entropy_scale: float = _f(
+        0.89,
+        "discrete actions only: with target_entropy None the target is this fraction of the "
+        "uniform policy's entropy log(n) (0.89: CleanRL's discrete SAC; Christodoulou 2019's "
+        "0.98 keeps the policy close to uniform on many tasks)",
+    )
     buffer_size: int = _f(1_000_000, "replay capacity in transitions")
     precision: str = _f(
         "fp32",
@@ -314,8 +324,10 @@ def total_drop(cfg: Config, knob: float) -> int:
     return round(scale * knob)
 
 
-def resolve(cfg: Config, act_dim: int) -> Resolved:
-    """Check the config and fill the derived defaults; raise StqeError naming the bad field."""
+def resolve(cfg: Config, act_dim: int, discrete: bool = False) -> Resolved:
+    """Check the config and fill the derived defaults; raise StqeError naming the bad field.
+
+    ``act_dim``: action dimensions, or the number of actions n when ``discrete``."""
     c, t, k, o, r = cfg.critic, cfg.target, cfg.calibrator, cfg.optim, cfg.run
     _check_finite(cfg)
     if not 0 <= r.seed <= SEED_MAX:
@@ -387,8 +399,38 @@ def resolve(cfg: Config, act_dim: int) -> Resolved:
                 f"calib_window ({k.calib_window}) must be smaller than buffer_size "
                 f"({o.buffer_size}) so the calibration pairs are still stored"
             )
-    te = -float(act_dim) if o.target_entropy is None else float(o.target_entropy)
+    if discrete:
+        _check_discrete(cfg, act_dim)
+    if o.target_entropy is not None:
+        te = float(o.target_entropy)
+    elif discrete:
+        te = o.target_entropy_scale * math.log(act_dim)
+    else:
+        te = -float(act_dim)
     return Resolved(te, knob_init, knob_max, knob_scale)
+
+
+def _check_discrete(cfg: Config, n: int) -> None:
+    """Discrete actions (ALGORITHMS.md §1–3 per action): scalar rules only."""
+    o = cfg.optim
+    if cfg.target.rule == "truncated_quantiles":
+        raise StqeError(
+            f"{cfg.algo} (truncated_quantiles) does not support discrete action spaces: the "
+            "soft value of a categorical policy mixes the per-action quantile targets, which "
+            "TQC's sorted atom target does not define; use sac, redq, aqe or stqe for a "
+            "Discrete env"
+        )
+    if not 0.0 < o.target_entropy_scale <= 1.0:
+        raise StqeError(
+            f"target_entropy_scale must lie in (0, 1] (a fraction of log(n), the entropy of the "
+            f"uniform policy), got {o.target_entropy_scale}"
+        )
+    if o.target_entropy is not None and o.target_entropy >= math.log(n) and n > 1:
+        raise StqeError(
+            f"target_entropy {o.target_entropy} is not below log({n}) = {math.log(n):.4f}, the "
+            "highest entropy a policy over these actions can have, so alpha would grow without "
+            "bound; leave it unset (target_entropy_scale*log(n)) or lower it"
+        )
 
 
 def _check_finite(cfg: Config) -> None:

@@ -1,13 +1,17 @@
-"""Environment creation and checks: any Gymnasium env with a bounded Box action space.
+"""Environment creation and checks: any Gymnasium env with a bounded Box or a Discrete action
+space.
 
-The policy acts in [−1, 1]; Gymnasium's ``RescaleAction`` wrapper maps that affinely onto the
-environment's own bounds (asymmetric bounds such as [−2, 3] included), ALGORITHMS.md §0.3.
+Box: the policy acts in [−1, 1]; Gymnasium's ``RescaleAction`` wrapper maps that affinely onto
+the environment's own bounds (asymmetric bounds such as [−2, 3] included), ALGORITHMS.md §0.3.
+Discrete(n, start): the policy picks an index in 0..n−1; a ``start`` other than 0 is added by a
+wrapper, so the agent (and the warm-up's uniform sampling) always see Discrete(n).
 """
 
 from __future__ import annotations
 
 import copy
 from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -53,21 +57,46 @@ def _make_raw(env: EnvSpec) -> gym.Env:
     )
 
 
-def check_spaces(env: gym.Env) -> tuple[int, int]:
-    """Return (obs_dim, act_dim) or raise a StqeError naming the unsupported space."""
+class Spaces(NamedTuple):
+    """What the agent is built for: observation width, action width and the action kind."""
+
+    obs_dim: int
+    act_dim: int  # Box: action dimensions; Discrete: the number of actions n
+    discrete: bool
+
+    @property
+    def act_width(self) -> int:
+        """Floats per stored action: the Box's dimensions, or 1 (the index) for Discrete."""
+        return 1 if self.discrete else self.act_dim
+
+    def describe(self) -> str:
+        kind = (
+            f"{self.act_dim} discrete actions" if self.discrete else f"{self.act_dim}-d Box actions"
+        )
+        return f"{self.obs_dim}-d observations, {kind}"
+
+
+def check_spaces(env: gym.Env) -> Spaces:
+    """Return the env's :class:`Spaces` or raise a StqeError naming the unsupported space."""
     act = env.action_space
-    if not isinstance(act, gym.spaces.Box):
+    discrete = isinstance(act, gym.spaces.Discrete)
+    if discrete:
+        if int(act.n) < 1:
+            raise StqeError(f"action space {act} has no actions")
+    elif not isinstance(act, gym.spaces.Box):
         raise StqeError(
-            f"action space {act} is not supported: stqe needs a bounded Box action "
-            "space (continuous control)"
+            f"action space {act} is not supported: stqe needs a bounded Box action space "
+            "(continuous control) or a Discrete one (MultiDiscrete, MultiBinary, Tuple and Dict "
+            "action spaces are not supported)"
         )
-    if not (np.all(np.isfinite(act.low)) and np.all(np.isfinite(act.high))):
-        raise StqeError(
-            f"action space {act} is unbounded: stqe needs a bounded Box action "
-            "space (finite low and high)"
-        )
-    if np.any(act.high <= act.low):
-        raise StqeError(f"action space {act} has high <= low in some dimension")
+    else:
+        if not (np.all(np.isfinite(act.low)) and np.all(np.isfinite(act.high))):
+            raise StqeError(
+                f"action space {act} is unbounded: stqe needs a bounded Box action "
+                "space (finite low and high)"
+            )
+        if np.any(act.high <= act.low):
+            raise StqeError(f"action space {act} has high <= low in some dimension")
     obs = env.observation_space
     if not isinstance(obs, gym.spaces.Box):
         raise StqeError(
@@ -75,13 +104,34 @@ def check_spaces(env: gym.Env) -> tuple[int, int]:
             "observation space (flatten dict observations with "
             "gymnasium.wrappers.FlattenObservation)"
         )
-    return int(np.prod(obs.shape)), int(np.prod(act.shape))
+    n_act = int(act.n) if discrete else int(np.prod(act.shape))
+    return Spaces(int(np.prod(obs.shape)), n_act, discrete)
+
+
+def stored_spaces(data: dict[str, Any]) -> Spaces:
+    """The spaces a checkpoint or model file was trained with (files from before discrete
+    actions have no ``discrete`` key: they were Box)."""
+    return Spaces(int(data["obs_dim"]), int(data["act_dim"]), bool(data.get("discrete", False)))
+
+
+class ShiftDiscrete(gym.ActionWrapper):
+    """Discrete(n, start) seen as Discrete(n): the agent's index i is the env's action start + i."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        assert isinstance(env.action_space, gym.spaces.Discrete)
+        self.start = int(env.action_space.start)
+        self.action_space = gym.spaces.Discrete(int(env.action_space.n))
+
+    def action(self, action: Any) -> Any:
+        return self.start + int(action)
 
 
 def make_env(env: EnvSpec) -> gym.Env:
-    """Create (or wrap) an environment so the agent acts in [−1, 1]."""
+    """Create (or wrap) an environment so the agent acts in [−1, 1] (Box) or 0..n−1 (Discrete)."""
     raw = _make_raw(env)
-    check_spaces(raw)
+    if check_spaces(raw).discrete:
+        return ShiftDiscrete(raw) if int(raw.action_space.start) != 0 else raw
     lo = np.full(raw.action_space.shape, -1.0, dtype=raw.action_space.dtype)
     return RescaleAction(raw, lo, -lo)
 

@@ -91,6 +91,12 @@ class _Stacked:
         self.opt.zero_grad(set_to_none=True)
 
 
+_DISCRETE = (
+    "several seeds in one process (--seeds) support Box action spaces only; train the seeds of "
+    "a Discrete env one by one, or in parallel with `stqe sweep`"
+)
+
+
 def check_group(agents: list[Agent]) -> None:
     """The agents can form a group: one config but the seed, no ``compile``."""
     if not agents:
@@ -99,6 +105,8 @@ def check_group(agents: list[Agent]) -> None:
     for a in agents[1:]:
         if _config_without_seed(a) != _config_without_seed(a0):
             raise StqeError("the runs of a seed group must share one config but the seed")
+    if a0.discrete:
+        raise StqeError(_DISCRETE)
     if a0.cfg.optim.compile:
         raise StqeError(
             "compile is not supported with several seeds in one process yet; drop --compile "
@@ -299,9 +307,16 @@ def seed_group(
 ) -> SeedGroupTrainer:
     """A group of fresh trainers, one per seed, in ``run_dir(default_name, seed)``
     (default name ``ALGO_ENV_sSEED``); trainers already built are closed if one fails."""
+    from stqe.envs import check_spaces, make_env
     from stqe.presets import make_config
     from stqe.trainer import Trainer
 
+    probe = make_env(env)  # refuse a Discrete env before any run directory is made
+    try:
+        if check_spaces(probe).discrete:
+            raise StqeError(_DISCRETE)
+    finally:
+        probe.close()
     trainers: list[Trainer] = []
     try:
         for seed in seeds:

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from stqe.agent import Agent
+from stqe.agent import Agent, make_agent
 from stqe.checkpoint import (
     CHECKPOINT_FILE,
     CHECKPOINT_FORMAT,
@@ -48,7 +48,14 @@ from stqe.checkpoint import (
     save_torch,
 )
 from stqe.config import Config, as_int, check_buffer_memory, check_run_length, resolve
-from stqe.envs import EnvSpec, check_spaces, env_source, make_env, make_eval_env
+from stqe.envs import (
+    EnvSpec,
+    check_spaces,
+    env_source,
+    make_env,
+    make_eval_env,
+    stored_spaces,
+)
 from stqe.errors import StqeError
 from stqe.evaluation import bias_probe, episode_cap, evaluate
 from stqe.logger import RunLogger
@@ -207,9 +214,10 @@ class Trainer:
         self.device = resolve_device(r.device)
         self.env = make_env(spec)
         self.eval_env = make_eval_env(spec, self.env)
-        obs_dim, act_dim = check_spaces(self.env)
-        resolve(cfg, act_dim)  # validate before allocating anything large
-        check_buffer_memory(cfg, obs_dim, act_dim, self.device.type)
+        self.spaces = check_spaces(self.env)
+        obs_dim, act_dim, discrete = self.spaces
+        resolve(cfg, act_dim, discrete)  # validate before allocating anything large
+        check_buffer_memory(cfg, obs_dim, self.spaces.act_width, self.device.type)
         if check_length:
             check_run_length(cfg)
         resumed = _checkpoint is not None
@@ -226,13 +234,18 @@ class Trainer:
         elif r.threads > 0:
             torch.set_num_threads(r.threads)
         seed_everything(r.seed)
-        raw = self.env.env.action_space  # the environment's own bounds (RescaleAction inside)
-        self.action_low = np.asarray(raw.low, np.float64)
-        self.action_high = np.asarray(raw.high, np.float64)
+        if discrete:  # the env's own first action (ShiftDiscrete adds it; predict returns it)
+            self.action_start = int(getattr(self.env, "start", 0))
+        else:  # the environment's own bounds (RescaleAction inside)
+            raw = self.env.env.action_space
+            self.action_low = np.asarray(raw.low, np.float64)
+            self.action_high = np.asarray(raw.high, np.float64)
         self.obs_shape = tuple(self.env.observation_space.shape or ())
         self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.agent = Agent(cfg, obs_dim, act_dim, self.device)
-        self.replay = ReplayBuffer(cfg.optim.buffer_size, obs_dim, act_dim, self.device)
+        self.agent = make_agent(cfg, self.spaces, self.device)
+        self.replay = ReplayBuffer(
+            cfg.optim.buffer_size, obs_dim, self.spaces.act_width, self.device
+        )
         self.probe = ProbeStreams(r.seed, self.device)
         self.run_dir = run_dir
         self._lock: RunLock | None = None
@@ -529,11 +542,10 @@ class Trainer:
         }
 
     def _load_checkpoint(self, data: dict[str, Any]) -> None:
-        if (data["obs_dim"], data["act_dim"]) != (self.obs_dim, self.act_dim):
+        if stored_spaces(data) != self.spaces:
             raise StqeError(
-                f"the checkpoint was trained with observation/action dims "
-                f"{data['obs_dim']}/{data['act_dim']}, but this env has "
-                f"{self.obs_dim}/{self.act_dim}"
+                f"the checkpoint was trained with {stored_spaces(data).describe()}, but this env "
+                f"has {self.spaces.describe()}"
             )
         load_agent_state(self.agent, data["agent"], "the checkpoint")
         self.replay.load_state_dict(data["replay"])
@@ -578,6 +590,7 @@ class Trainer:
             "env_source": self.env_source,
             "obs_dim": self.obs_dim,
             "act_dim": self.act_dim,
+            "discrete": self.spaces.discrete,
             **snap,
             "replay": self.replay.state_dict(at_mark=True),
         }
@@ -591,6 +604,7 @@ class Trainer:
             "env_source": self.env_source,
             "obs_dim": self.obs_dim,
             "act_dim": self.act_dim,
+            "discrete": self.spaces.discrete,
             "env_step": self.env_step,
             "agent": self.agent.state_dict(with_tracker=False),
         }

@@ -111,7 +111,9 @@ def cli(tmp_path_factory) -> dict[str, tuple[int, str, str]]:
     out = tmp_path_factory.mktemp("cli_runs")
     commands = {algo: _train_args(algo, out) for algo in SUBPROCESS_PRESETS}
     commands["help"] = ["train", "--help"]
-    commands["discrete"] = ["train", "--out", str(out / "bad"), "--env", "CartPole-v1"]
+    commands["discrete"] = [
+        *("train", "--out", str(out / "bad"), "--algo", "tqc", "--env", "CartPole-v1")
+    ]
     procs = {
         key: subprocess.Popen(
             _stqe(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()
@@ -252,7 +254,7 @@ def test_help_subprocess(cli):
 # --------------------------------------------------------------------------------- errors
 BAD = {
     "unknown env": (["--env", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
-    "discrete": (["--env", "CartPole-v1"], "Box"),
+    "discrete": (["--algo", "tqc", "--env", "CartPole-v1"], "not support discrete action"),
     "drop": (["--algo", "aqe", "--drop", "10"], "drop=10"),
     "subset": (["--algo", "redq", "--subset-size", "11"], "subset_size m=11"),
     "steps 0": (["--steps", "0"], "steps must be a positive integer"),
@@ -300,4 +302,4 @@ def test_output_path_under_a_file(capsys, tmp_path):
 
 def test_bad_input_subprocess(cli):
     rc, _, stderr = cli["discrete"]
-    _assert_one_line_error(rc, stderr, "Box")
+    _assert_one_line_error(rc, stderr, "not support discrete action")

@@ -108,11 +108,28 @@ def test_unknown_mujoco_id_hints_at_the_extra():
         make_env("NoSuchCheetah-v5")
 
 
-def test_discrete_action_space_names_box():
-    with pytest.raises(StqeError, match=r"Discrete.*not supported.*bounded Box action"):
-        make_env("CartPole-v1")
-    with pytest.raises(StqeError, match="Box"):
-        SAC("CartPole-v1", device="cpu")
+class _SpaceEnv(RecordingEnv):
+    """RecordingEnv with an arbitrary action space."""
+
+    def __init__(self, action_space: gym.Space) -> None:
+        super().__init__()
+        self.action_space = action_space
+
+
+@pytest.mark.parametrize(
+    "space",
+    [gym.spaces.MultiDiscrete([2, 3]), gym.spaces.MultiBinary(3)],
+    ids=["MultiDiscrete", "MultiBinary"],
+)
+def test_unsupported_action_spaces_name_box_and_discrete(space):
+    with pytest.raises(StqeError, match=r"not supported.*bounded Box.*or a Discrete"):
+        make_env(_SpaceEnv(space))
+
+
+def test_tqc_refuses_a_discrete_env():
+    for cls in (stqe.TQC, stqe.ACCTQC):
+        with pytest.raises(StqeError, match=r"does not support discrete action spaces.*stqe"):
+            cls("CartPole-v1", device="cpu")
 
 
 def test_unbounded_action_space():
@@ -232,10 +249,13 @@ def test_load_with_env_of_another_shape_or_class(user_env_models):
     from stqe import AQE
 
     path = user_env_models["factory"]  # observation dim 2, action dim 1
-    msg = f"env Pendulum-v1 has observation/action dims 3/1, but '{path}' was trained with 2/1"
+    msg = (
+        f"env Pendulum-v1 has 3-d observations, 1-d Box actions, but '{path}' was trained with 2-d "
+        "observations, 1-d Box actions"
+    )
     with pytest.raises(StqeError, match=f"^{re.escape(msg)}$"):
         stqe.load(path, env="Pendulum-v1", device="cpu")
-    with pytest.raises(StqeError, match=r"observation/action dims 3/1, but .* trained with 2/1"):
+    with pytest.raises(StqeError, match=r"1-d Box actions, but .* trained with 2-d"):
         stqe.load(path, env=gym.make("Pendulum-v1"), device="cpu")
     msg = f"'{path}' holds a SAC model, not AQE; load it with SAC.load or stqe.load"
     with pytest.raises(StqeError, match=f"^{re.escape(msg)}$"):

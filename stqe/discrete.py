@@ -1,0 +1,80 @@
+"""The agent for a Discrete(n) action space: SAC-discrete with the ensemble family's rules.
+
+Christodoulou 2019 (arXiv:1910.07207), with the target rule of ALGORITHMS.md §1–3/§6 applied per
+action. The critic gives Q(s, ·) for all n actions (nn/discrete.py), so every expectation over
+the policy is exact instead of sampled:
+
+- target: y = r + γ(1 − terminated)·V(s'), V(s') = Σ_a π(a|s')[rule(Q̄(s', a)) − α log π(a|s')],
+  where the rule (min of a random member subset for SAC/REDQ, mean of the lowest E·H − K for
+  AQE/STQE) reduces over the target members for each action separately, the subset drawn once
+  per minibatch as in the Box case;
+- critic loss: each member's Q(s, a) at the stored action regresses to y (the same loss);
+- actor: minimise E_s Σ_a π(a|s)(α log π(a|s) − Q_read(s, a)), Q_read the rule's actor read
+  (mean of members, or min over members for SAC) of the online critics, held constant;
+- α: minimise −log α·(Σ_a π(a|s) log π(a|s) + H̄) with H̄ = target_entropy_scale·log n by
+  default (config.py: 0.89, CleanRL's discrete SAC; Christodoulou's 0.98 is too close to the
+  uniform policy's entropy log n for many tasks).
+
+The ACC calibrator is unchanged: Monte-Carlo returns of the stored episodes against the critics
+at the taken actions. TQC and ACC-TQC are refused (config.py ``_check_discrete``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from stqe.agent import Agent
+from stqe.nn.discrete import CategoricalActor, DiscreteEnsembleCritic, at_actions, per_action
+from stqe.replay import Batch
+
+
+class DiscreteAgent(Agent):
+    """Agent whose actions are indices 0..n−1 (stored as one float column in the replay)."""
+
+    discrete = True
+    critic: DiscreteEnsembleCritic
+    actor: CategoricalActor
+
+    def _networks(self, obs_dim: int, n_actions: int) -> tuple[Any, Any]:
+        c, o = self.cfg.critic, self.cfg.optim
+        actor = CategoricalActor(obs_dim, n_actions, list(o.actor_hidden))
+        critic = DiscreteEnsembleCritic(
+            obs_dim, n_actions, c.ensemble_size, c.outputs, list(c.critic_hidden)
+        )
+        return actor, critic
+
+    def critic_target(self, batch: Batch, alpha: Tensor) -> Tensor:
+        """y = r + γ·(1 − terminated)·Σ_a π(a|s')(rule(Q̄(s', a)) − α·log π(a|s')), (B, 1)."""
+        with torch.no_grad():
+            with self._matmuls():
+                probs, logp = self.actor.probs(batch.next_obs)  # (B, n) each, fp32
+                members = self.rule.select_members(self.generator, self.device)
+                if self._compile_pending:
+                    self._compile_critic(batch.obs, batch.next_obs, members)
+                next_q = self.critic.split(self._target_net(batch.next_obs, members))
+            backup = per_action(self.rule.target, next_q.float())  # (B, n, 1)
+            soft = (probs * (backup.squeeze(-1) - alpha * logp)).sum(dim=-1, keepdim=True)
+            mask = 1.0 - batch.terminated  # (B, 1)
+            return batch.rew + self.cfg.optim.gamma * mask * soft
+
+    def _online_q(self, batch: Batch) -> Tensor:
+        return at_actions(self.critic.split(self._online_net(batch.obs)), batch.act)
+
+    def actor_losses(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(actor loss, α loss, Σ_a π log π (B, 1)): exact expectations over the n actions;
+        the critic values are constants (no graph through the critic)."""
+        with self._matmuls():
+            with torch.no_grad():
+                q = self.critic.all_actions(obs).float()  # (E, B, n, K)
+            probs, logp = self.actor.probs(obs)  # (B, n) each
+        q_read = per_action(self.rule.actor_value, q)  # (B, n)
+        actor_loss = (probs * (self.alpha * logp - q_read)).sum(dim=-1).mean()
+        neg_entropy = (probs * logp).sum(dim=-1, keepdim=True).detach()  # (B, 1)
+        alpha_loss = -(self.log_alpha * (neg_entropy + self.target_entropy)).mean()
+        return actor_loss, alpha_loss, neg_entropy
+
+    def _q_at(self, obs: Tensor, act: Tensor) -> Tensor:
+        return at_actions(self.critic.all_actions(obs), act)
