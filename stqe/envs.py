@@ -10,6 +10,7 @@ wrapper, so the agent (and the warm-up's uniform sampling) always see Discrete(n
 from __future__ import annotations
 
 import copy
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -134,6 +135,16 @@ def make_env(env: EnvSpec) -> gym.Env:
         return ShiftDiscrete(raw) if int(raw.action_space.start) != 0 else raw
     lo = np.full(raw.action_space.shape, -1.0, dtype=raw.action_space.dtype)
     return RescaleAction(raw, lo, -lo)
+
+
+@functools.cache
+def spaces_of(env_id: str) -> Spaces:
+    """The :class:`Spaces` of a registered env id (made once per process, then closed)."""
+    env = make_env(env_id)
+    try:
+        return check_spaces(env)
+    finally:
+        env.close()
 
 
 def make_eval_env(env: EnvSpec, train_env: gym.Env) -> gym.Env:

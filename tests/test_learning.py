@@ -37,3 +37,12 @@ def test_stqe_drop_count_moves():
         seen.add(model.agent.drop)
     assert model.agent.calibrator is not None and model.agent.calibrator.count > 0
     assert len(seen) > 1, f"K never moved: {seen}"
+
+
+def test_discrete_sac_learns_cartpole():
+    """SAC-discrete balances CartPole-v1 (docs/discrete.md): well above the ~22 of a random
+    policy after 15k steps with the preset's defaults and a 1000-step warm-up."""
+    model = SAC("CartPole-v1", seed=0, device="cpu", probe_episodes=0, warmup=1000)
+    model.learn(15_000)
+    mean, _ = model.evaluate(episodes=10)
+    assert mean >= 200.0, f"SAC reached only {mean:.1f} on CartPole-v1 after 15000 steps"

@@ -173,6 +173,7 @@ BAD_SPECS = {
     "grid field": ("[overrides]\nseed = 3\n[algos.sac]\n", "use `seeds` instead"),
     "variant without algo": ("[variants.x]\nutd = 3\n", "needs `algo"),
     "unknown env": ('envs = ["Nope-v0"]\n[algos.sac]\n', "unknown environment id 'Nope-v0'"),
+    "tqc discrete": ('envs = ["CartPole-v1"]\n[algos.tqc]\n', "not support discrete action"),
 }
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from stqe.config import SEED_MAX, Config, apply_overrides, check_run_length, field_sections, resolve
+from stqe.envs import spaces_of
 from stqe.errors import StqeError
 from stqe.presets import ALIASES, PRESETS, canonical, make_config
 
@@ -222,13 +223,24 @@ def build(
 
 
 def _check_run(run: RunSpec, where: str) -> None:
-    """``make_config`` and the env-independent checks of ``resolve`` for one run."""
+    """``make_config`` and the checks of ``resolve`` for one run, against its env's spaces."""
     try:
         cfg = run.config()
         check_run_length(cfg)
-        resolve(cfg, 1)  # only the default target entropy depends on the env's action dim
+        resolve(cfg, *_spaces(cfg.run.env))
     except StqeError as exc:
         raise StqeError(f"{where}, run {run.run_dir}: {exc}") from None
+
+
+def _spaces(env_id: str) -> tuple[int, bool]:
+    """(action dims or n, discrete) of ``env_id``, so that e.g. TQC on a Discrete env fails
+    when the spec is read; an env this process cannot make (a cluster-only dependency) is
+    checked as a 1-d Box here and reports its own error when its run starts."""
+    try:
+        spaces = spaces_of(env_id)
+    except StqeError:
+        return 1, False
+    return spaces.act_dim, spaces.discrete
 
 
 def from_flags(
