@@ -117,10 +117,11 @@ class OptimConfig:
         "discrete actions",
     )
     target_entropy_scale: float = _f(
-        0.89,
+        0.7,
         "discrete actions only: with target_entropy None the target is this fraction of the "
-        "uniform policy's entropy log(n) (0.89: CleanRL's discrete SAC; Christodoulou 2019's "
-        "0.98 keeps the policy close to uniform on many tasks)",
+        "uniform policy's entropy log(n) (0.7 as in Ni et al. 2022's SAC-discrete; "
+        "Christodoulou 2019's 0.98 and CleanRL's 0.89 let alpha grow without bound on "
+        "CartPole, docs/discrete.md)",
     )
     buffer_size: int = _f(1_000_000, "replay capacity in transitions")
     precision: str = _f(

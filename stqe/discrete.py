@@ -12,8 +12,9 @@ the policy is exact instead of sampled:
 - actor: minimise E_s Σ_a π(a|s)(α log π(a|s) − Q_read(s, a)), Q_read the rule's actor read
   (mean of members, or min over members for SAC) of the online critics, held constant;
 - α: minimise −log α·(Σ_a π(a|s) log π(a|s) + H̄) with H̄ = target_entropy_scale·log n by
-  default (config.py: 0.89, CleanRL's discrete SAC; Christodoulou's 0.98 is too close to the
-  uniform policy's entropy log n for many tasks).
+  default (config.py: 0.7, the ratio of Ni et al. 2022's SAC-discrete on CartPole and
+  LunarLander; Christodoulou's 0.98 and CleanRL's 0.89 are so close to the uniform policy's
+  entropy log n that α grows without bound on CartPole, docs/discrete.md).
 
 The ACC calibrator is unchanged: Monte-Carlo returns of the stored episodes against the critics
 at the taken actions. TQC and ACC-TQC are refused (config.py ``_check_discrete``).

@@ -140,7 +140,7 @@ def test_actor_and_alpha_losses_equal_a_hand_computation(tiny_config, algo, read
     h = float(-(pi * pi.log()).sum())
     assert float(neg_entropy.mean()) == pytest.approx(-h, rel=1e-5)
     te = agent.target_entropy
-    assert te == pytest.approx(0.89 * math.log(N))  # the default: 0.89·log n
+    assert te == pytest.approx(0.7 * math.log(N))  # the default: 0.7·log n
     assert alpha_loss.item() == pytest.approx(-math.log(0.5) * (-h + te), rel=1e-5)
     # the actor's gradient flows through π only; the critic gets none
     actor_loss.backward()
@@ -150,7 +150,7 @@ def test_actor_and_alpha_losses_equal_a_hand_computation(tiny_config, algo, read
 
 def test_alpha_grows_while_the_entropy_is_below_its_target(tiny_config):
     agent = _agent(tiny_config, "sac", init_alpha=0.5)
-    _constant(agent, Q)  # H(softmax(LOGITS)) ≈ 0.66 < 0.89·log 3 ≈ 0.98
+    _constant(agent, Q)  # H(softmax(LOGITS)) ≈ 0.62 < 0.7·log 3 ≈ 0.77
     before = agent.log_alpha.item()
     agent.actor_step(torch.randn(8, OBS))
     assert agent.log_alpha.item() > before
@@ -158,7 +158,7 @@ def test_alpha_grows_while_the_entropy_is_below_its_target(tiny_config):
 
 def test_target_entropy_default_and_its_checks(tiny_config):
     cfg = tiny_config("stqe")
-    assert resolve(cfg, 4, discrete=True).target_entropy == pytest.approx(0.89 * math.log(4))
+    assert resolve(cfg, 4, discrete=True).target_entropy == pytest.approx(0.7 * math.log(4))
     assert resolve(cfg, 4).target_entropy == -4.0  # a 4-d Box: −dim(A)
     scaled = tiny_config("sac", target_entropy_scale=0.5)
     assert resolve(scaled, 2, discrete=True).target_entropy == pytest.approx(0.5 * math.log(2))
@@ -260,3 +260,17 @@ def test_several_seeds_in_one_process_refuse_a_discrete_env(tmp_path, tiny_overr
     with pytest.raises(StqeError, match=r"--seeds\) support Box action spaces only"):
         stqe.train_seeds("sac", "0-1", env="CartPole-v1", out=tmp_path, **tiny_overrides)
     assert not any(tmp_path.iterdir())  # refused before any run directory was made
+
+
+def test_cli_trains_evaluates_and_records_a_discrete_env(tmp_path, capsys):
+    from stqe.cli import main
+
+    tiny = [*("--critic-hidden", "32", "32", "--actor-hidden", "32", "32", "--batch-size", "32")]
+    tiny += [*("--warmup", "64", "--eval-every", "100", "--eval-episodes", "1", "--no-plots")]
+    args = ["train", "--algo", "aqe", "--env", "CartPole-v1", "--steps", "200", "--utd", "2"]
+    rc = main([*args, *tiny, "--out", str(tmp_path), "--device", "cpu", "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    run = tmp_path / "aqe_CartPole-v1_s0"
+    assert main(["eval", str(run), "--episodes", "2", "--video", str(tmp_path / "v")]) == 0
+    assert "over 2 deterministic episodes" in capsys.readouterr().out
+    assert sorted((tmp_path / "v").glob("*.mp4"))  # CartPole renders rgb_array frames

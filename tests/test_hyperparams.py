@@ -68,3 +68,10 @@ def test_help_shows_the_values_of_the_chosen_env():
     assert re.search(r"--drop DROP .*?\(default: 0\.0\)", cheetah)
     pendulum = _help("--algo", "tqc")
     assert re.search(r"--critic-hidden N \[N \.\.\.\] .*?\(default: \[256, 256\]\)", pendulum)
+
+
+def test_acrobot_gets_its_measured_discrete_values():
+    for algo in ("sac", "redq", "aqe", "stqe"):
+        o = make_config(algo, "Acrobot-v1").optim
+        assert (o.init_alpha, o.target_entropy_scale) == (0.1, 0.5), algo
+    assert make_config("stqe", "CartPole-v1").optim.target_entropy_scale == 0.7  # the default
