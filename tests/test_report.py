@@ -246,6 +246,38 @@ def test_steps_to_threshold(sweep: Path) -> None:
     assert never["sac"]["reached"] == 0 and math.isnan(never["sac"]["median"])
 
 
+def test_thresholds_per_env_default_to_gymnasium_then_minus_200() -> None:
+    envs = ["CartPole-v1", "Acrobot-v1", "Pendulum-v1", "NoSuchEnv-v0"]
+    got = report.env_thresholds(envs)
+    assert {e: t["value"] for e, t in got.items()} == {
+        "CartPole-v1": 475.0,
+        "Acrobot-v1": -100.0,
+        "Pendulum-v1": -200.0,  # no registered reward_threshold
+        "NoSuchEnv-v0": -200.0,
+    }
+    assert got["CartPole-v1"]["source"] == "Gymnasium reward_threshold"
+    assert got["Pendulum-v1"]["source"] == "default"
+    mixed = report.env_thresholds(envs[:2], {"CartPole-v1": 400.0})
+    assert (mixed["CartPole-v1"]["value"], mixed["CartPole-v1"]["source"]) == (400.0, "given")
+    assert mixed["Acrobot-v1"]["value"] == -100.0
+    assert {t["value"] for t in report.env_thresholds(envs, -150.0).values()} == {-150.0}
+
+
+def test_threshold_flags_parse_and_refuse_mixtures() -> None:
+    assert report.parse_thresholds(None) is None
+    assert report.parse_thresholds(["-180"]) == -180.0
+    pairs = report.parse_thresholds(["CartPole-v1=450", "Acrobot-v1=-120"])
+    assert pairs == {"CartPole-v1": 450.0, "Acrobot-v1": -120.0}
+    for bad, msg in (
+        (["-180", "CartPole-v1=450"], "not both"),
+        (["-180", "-150"], "not both"),
+        (["CartPole-v1=x"], "ENV=RETURN"),
+        (["nan"], "finite"),
+    ):
+        with pytest.raises(StqeError, match=msg):
+            report.parse_thresholds(bad)
+
+
 def test_files_protocol_and_json(built: tuple[Path, dict[str, Any]]) -> None:
     md, data = built
     out = md.parent
@@ -345,7 +377,7 @@ def test_cli_hook(sweep: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str
     parser = argparse.ArgumentParser(prog="stqe")
     report.add_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["report", str(sweep / "sac"), "--out", str(tmp_path / "o")])
-    assert (args.threshold, args.stage) == (-200.0, 10_000)
+    assert (args.threshold, args.stage) == (None, 10_000)
     assert args.func(args) == 0
     assert capsys.readouterr().out.strip() == str(tmp_path / "o" / "report.md")
     assert "--stage 10000" in (tmp_path / "o" / "report.md").read_text()

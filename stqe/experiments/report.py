@@ -24,7 +24,7 @@ import os
 import shlex
 import subprocess
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -69,6 +69,11 @@ PUBLISHED_LABEL = "published (seed report), not comparable: mixed protocols"
 EVAL_REQUIRED = ("env_step", "return_mean")
 CALIB_REQUIRED = ("env_step", "knob_after", "drop", "bias_normalized")
 ZOOM_BOTTOM = -300.0
+#: Steps-to-threshold return of an env with no given value and no Gymnasium reward_threshold
+#: (Pendulum-v1 has none; −200 is this project's "learned to swing up" line).
+DEFAULT_THRESHOLD = -200.0
+
+Thresholds = float | Mapping[str, float] | None
 FIGURES = {
     "fig8": "fig8_learning_curves.png",
     "fig9": "fig9_learning_curves_zoom.png",
@@ -390,15 +395,46 @@ def first_step_at(steps: np.ndarray, values: np.ndarray, threshold: float) -> in
     return int(steps[hit[0]]) if hit.size else None
 
 
+def env_thresholds(envs: Iterable[str], given: Thresholds = None) -> dict[str, dict[str, Any]]:
+    """Per env the steps-to-threshold return and where it comes from: ``given`` (one number for
+    every env, or a mapping env -> number), else the env's Gymnasium ``reward_threshold``
+    (CartPole-v1 475, Acrobot-v1 −100, Hopper-v5 3800, ...), else ``DEFAULT_THRESHOLD``."""
+    out: dict[str, dict[str, Any]] = {}
+    for env in envs:
+        if isinstance(given, (int, float)):
+            out[env] = {"value": float(given), "source": "given"}
+        elif given is not None and env in given:
+            out[env] = {"value": float(given[env]), "source": "given"}
+        elif (registered := _reward_threshold(env)) is not None:
+            out[env] = {"value": registered, "source": "Gymnasium reward_threshold"}
+        else:
+            out[env] = {"value": DEFAULT_THRESHOLD, "source": "default"}
+    return out
+
+
+def _reward_threshold(env: str) -> float | None:
+    """The registered ``reward_threshold`` of a Gymnasium id (a spec lookup, no env made)."""
+    try:
+        import gymnasium as gym
+
+        value = gym.spec(env).reward_threshold
+    except Exception:  # unregistered, or a namespace whose module is missing
+        return None
+    return None if value is None else float(value)
+
+
 def threshold_table(
-    groups: dict[tuple[str, str], list[Run]], threshold: float
+    groups: dict[tuple[str, str], list[Run]], threshold: Thresholds = None
 ) -> list[dict[str, Any]]:
-    """Per group: first eval step with return_mean >= threshold per seed, median, count."""
+    """Per group: first eval step with return_mean >= its env's threshold (env_thresholds) per
+    seed, median, count."""
+    per_env = env_thresholds(_envs(groups), threshold)
     rows = []
     for (algo, env), runs in groups.items():
+        value = per_env[env]["value"]
         seeds = []
         for r in runs:
-            step = first_step_at(r.eval["env_step"], r.eval["return_mean"], threshold)
+            step = first_step_at(r.eval["env_step"], r.eval["return_mean"], value)
             seeds.append(
                 {
                     "seed": r.seed,
@@ -413,6 +449,7 @@ def threshold_table(
             {
                 "algo": algo,
                 "env": env,
+                "threshold": value,
                 "n": len(runs),
                 "reached": len(hits),
                 "median": float(np.median(hits)) if hits else math.nan,
@@ -814,7 +851,7 @@ def _binning_rule(width: int) -> str:
 
 
 def protocol(
-    groups: dict[tuple[str, str], list[Run]], width: int, threshold: float, command: str
+    groups: dict[tuple[str, str], list[Run]], width: int, threshold: Thresholds, command: str
 ) -> dict[str, Any]:
     """What the report's numbers rest on."""
     episodes = sorted({str(r.eval_episodes) for rs in groups.values() for r in rs})
@@ -828,7 +865,7 @@ def protocol(
         "stage_width": width,
         "ci": stats.CI_DESCRIPTION,
         "iqm": "interquartile mean over seeds: scipy.stats.trim_mean(x, 0.25)",
-        "threshold": threshold,
+        "threshold": env_thresholds(_envs(groups), threshold),
         "commit": git_commit(),
         "versions": {d: _version(d) for d in ("stqe", "torch", "numpy", "scipy", "matplotlib")},
         "command": command,
@@ -862,7 +899,7 @@ def _published(table: dict[str, Any], width: int) -> dict[str, Any] | None:
 
 def build_report(
     paths: Sequence[str | os.PathLike[str]],
-    threshold: float = -200.0,
+    threshold: Thresholds = None,
     stage: int = 10_000,
     command: str | None = None,
 ) -> tuple[list[Run], dict[str, Any]]:
@@ -898,7 +935,7 @@ def build_report(
         "final_return": final_table(groups),
         "unfinished": unfinished_runs([r for rs in groups.values() for r in rs]),
         "steps_to_threshold": {
-            "threshold": threshold,
+            "threshold": env_thresholds(_envs(groups), threshold),
             "groups": threshold_table(groups, threshold),
         },
         "published_table1": _published(table, stage),
@@ -906,6 +943,11 @@ def build_report(
     if len(_envs(groups)) > 1:
         data["performance_profile"] = profile_data(groups)
     return runs, data
+
+
+def _thresholds_text(per_env: dict[str, dict[str, Any]]) -> str:
+    """Per env "ENV: value (source)", joined by "; " (the protocol line and the heading)."""
+    return "; ".join(f"{env}: {t['value']:g} ({t['source']})" for env, t in per_env.items())
 
 
 def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
@@ -921,7 +963,8 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         f"- Binning: {p['binning']}",
         f"- Confidence intervals: {p['ci']}",
         f"- IQM: {p['iqm']}",
-        f"- Threshold for steps-to-threshold: first evaluation with return ≥ {p['threshold']:g}",
+        "- Threshold for steps-to-threshold: first evaluation with return ≥ "
+        + _thresholds_text(p["threshold"]),
         f"- Commit: {p['commit']}",
         "- Versions: " + ", ".join(f"{k} {v}" for k, v in p["versions"].items()),
         f"- Command: `{p['command']}`",
@@ -1009,9 +1052,10 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
 
     st = data["steps_to_threshold"]
     lines += [
-        f"## Steps to threshold (first evaluation with return ≥ {st['threshold']:g})",
+        "## Steps to threshold",
         "",
-        "Median over the seeds that reached it.",
+        f"First evaluation with return ≥ {_thresholds_text(st['threshold'])}; median over the "
+        "seeds that reached it.",
         "",
     ]
     rows = []
@@ -1027,8 +1071,18 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
                     f"s{s['seed']}: not reached by {s['last_eval_step']:,} ({s['status']})"
                 )
         med = "—" if not g["reached"] else f"{g['median']:,.0f}"
-        rows.append([g["algo"], g["env"], f"{g['reached']}/{g['n']}", med, ", ".join(per_seed)])
-    lines += [*_md_table(["algo", "env", "reached", "median step", "per seed"], rows), ""]
+        rows.append(
+            [
+                g["algo"],
+                g["env"],
+                f"{g['threshold']:g}",
+                f"{g['reached']}/{g['n']}",
+                med,
+                ", ".join(per_seed),
+            ]
+        )
+    head = ["algo", "env", "threshold", "reached", "median step", "per seed"]
+    lines += [*_md_table(head, rows), ""]
 
     lines += ["## Unfinished and failed runs", ""]
     if data["unfinished"]:
@@ -1100,7 +1154,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
 def write_report(
     paths: Sequence[str | os.PathLike[str]],
     out: str | os.PathLike[str],
-    threshold: float = -200.0,
+    threshold: Thresholds = None,
     stage: int = 10_000,
     command: str | None = None,
 ) -> Path:
@@ -1154,9 +1208,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument(
         "--threshold",
-        type=float,
-        default=-200.0,
-        help="return for the steps-to-threshold table (default: -200)",
+        action="append",
+        metavar="[ENV=]RETURN",
+        help="return for the steps-to-threshold table: one number for every env, or ENV=RETURN "
+        "(repeatable); default per env: its Gymnasium reward_threshold (CartPole-v1 475, "
+        f"Acrobot-v1 -100, ...), else {DEFAULT_THRESHOLD:g}",
     )
     p.add_argument(
         "--stage", type=int, default=10_000, help="stage width in env steps (default: 10000)"
@@ -1164,8 +1220,37 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_cli)
 
 
+def parse_thresholds(values: Sequence[str] | None) -> Thresholds:
+    """``--threshold`` values: None, one number for every env, or ENV=RETURN pairs."""
+    if not values:
+        return None
+    pairs: dict[str, float] = {}
+    plain: list[float] = []
+    for v in values:
+        env, sep, num = v.rpartition("=")
+        try:
+            value = float(num)
+        except ValueError:
+            raise StqeError(
+                f"--threshold {v!r}: give a return (e.g. -200) or ENV=RETURN (e.g. CartPole-v1=475)"
+            ) from None
+        if not math.isfinite(value):
+            raise StqeError(f"--threshold {v!r}: the return must be finite")
+        if sep:
+            pairs[env] = value
+        else:
+            plain.append(value)
+    if plain and (pairs or len(plain) > 1):
+        raise StqeError(
+            "--threshold: give either one return for every env or ENV=RETURN pairs, not both"
+        )
+    return plain[0] if plain else pairs
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """``stqe report``: write the report and print the path of report.md."""
+    thresholds = parse_thresholds(args.threshold)
+    given = [x for v in (args.threshold or []) for x in ("--threshold", v)]
     command = shlex.join(
         [
             "stqe",
@@ -1173,12 +1258,11 @@ def run_cli(args: argparse.Namespace) -> int:
             *map(str, args.paths),
             "--out",
             str(args.out),
-            "--threshold",
-            f"{args.threshold:g}",
+            *given,
             "--stage",
             str(args.stage),
         ]
     )
-    md = write_report(args.paths, args.out, args.threshold, args.stage, command=command)
+    md = write_report(args.paths, args.out, thresholds, args.stage, command=command)
     print(md)
     return 0
