@@ -71,3 +71,20 @@ def test_compile_falls_back_to_eager_without_a_compiler(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     assert "finished" in out.stdout
     assert "training continues eagerly" in out.stderr
+
+
+def test_compiled_discrete_critic_steps_equal_eager_ones(tiny_config):
+    from stqe.discrete import DiscreteAgent
+
+    cpu = torch.device("cpu")
+    eager = DiscreteAgent(tiny_config("stqe", ensemble_size=4), 3, 2, cpu)
+    comp = DiscreteAgent(tiny_config("stqe", ensemble_size=4, compile=True), 3, 2, cpu)
+    comp.actor.load_state_dict(eager.actor.state_dict())
+    comp.critic.load_state_dict(eager.critic.state_dict())
+    b = _batch()
+    batch = b._replace(act=(b.act > 0).float())  # action indices 0/1
+    for _ in range(3):
+        l_e, _ = eager.critic_step(batch, torch.tensor(0.2))
+        l_c, _ = comp.critic_step(batch, torch.tensor(0.2))
+        torch.testing.assert_close(l_c, l_e, rtol=1e-5, atol=1e-5)
+    assert comp._online_net is not comp.critic.online

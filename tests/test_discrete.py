@@ -274,3 +274,21 @@ def test_cli_trains_evaluates_and_records_a_discrete_env(tmp_path, capsys):
     assert main(["eval", str(run), "--episodes", "2", "--video", str(tmp_path / "v")]) == 0
     assert "over 2 deterministic episodes" in capsys.readouterr().out
     assert sorted((tmp_path / "v").glob("*.mp4"))  # CartPole renders rgb_array frames
+
+
+def test_bf16_discrete_update_stays_close_to_fp32(tiny_config):
+    fp32 = _agent(tiny_config, "aqe")
+    bf16 = _agent(tiny_config, "aqe", precision="bf16")
+    bf16.actor.load_state_dict(fp32.actor.state_dict())
+    bf16.critic.load_state_dict(fp32.critic.state_dict())
+    b = _batch()
+    for agent in (fp32, bf16):
+        agent.generator.manual_seed(0)
+    y32, y16 = fp32.critic_target(b, fp32.alpha), bf16.critic_target(b, bf16.alpha)
+    assert y16.dtype == torch.float32  # targets come back in fp32
+    torch.testing.assert_close(y16, y32, rtol=2e-2, atol=2e-2)
+    obs = torch.randn(16, OBS)
+    a32, _, h32 = fp32.actor_losses(obs)
+    a16, _, h16 = bf16.actor_losses(obs)
+    torch.testing.assert_close(a16, a32, rtol=2e-2, atol=2e-2)
+    torch.testing.assert_close(h16, h32, rtol=2e-2, atol=2e-2)
