@@ -263,6 +263,13 @@ def test_thresholds_per_env_default_to_gymnasium_then_minus_200() -> None:
     assert {t["value"] for t in report.env_thresholds(envs, -150.0).values()} == {-150.0}
 
 
+def test_fig9_zoom_keeps_pendulums_minus_300_and_follows_other_thresholds() -> None:
+    assert report.zoom_bottom(-200.0) == -300.0  # Pendulum-v1's default threshold
+    assert report.zoom_bottom(475.0) == 237.5  # CartPole-v1
+    assert report.zoom_bottom(-100.0) == -150.0  # Acrobot-v1
+    assert report.zoom_bottom(0.0) == -50.0
+
+
 def test_threshold_flags_parse_and_refuse_mixtures() -> None:
     assert report.parse_thresholds(None) is None
     assert report.parse_thresholds(["-180"]) == -180.0

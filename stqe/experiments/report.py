@@ -68,7 +68,6 @@ PUBLISHED_LABEL = "published (seed report), not comparable: mixed protocols"
 
 EVAL_REQUIRED = ("env_step", "return_mean")
 CALIB_REQUIRED = ("env_step", "knob_after", "drop", "bias_normalized")
-ZOOM_BOTTOM = -300.0
 #: Steps-to-threshold return of an env with no given value and no Gymnasium reward_threshold
 #: (Pendulum-v1 has none; −200 is this project's "learned to swing up" line).
 DEFAULT_THRESHOLD = -200.0
@@ -521,15 +520,21 @@ def _plot_band(ax: Any, c: dict[str, Any], colour: str, label: str) -> None:
         ax.fill_between(c["steps"], c["lo"], c["hi"], where=ok, color=colour, alpha=0.2, lw=0)
 
 
+def zoom_bottom(threshold: float) -> float:
+    """Fig. 9's lower y limit for an env: its threshold − max(|threshold|/2, 50), i.e. −300 for
+    Pendulum-v1 (−200), 237.5 for CartPole-v1 (475), −150 for Acrobot-v1 (−100)."""
+    return threshold - max(abs(threshold) / 2.0, 50.0)
+
+
 def fig_learning_curves(
     groups: dict[tuple[str, str], list[Run]],
     cmap: dict[str, str],
     path: Path,
-    bottom: float | None = None,
+    bottom: Mapping[str, float] | None = None,
     width: int | None = None,
 ) -> Path:
-    """Fig. 8 (and Fig. 9 with ``bottom``): mean eval return vs env steps with a 95 % CI band;
-    dotted lines at the stage boundaries (multiples of ``width``)."""
+    """Fig. 8 (and Fig. 9 with ``bottom``, a lower y limit per env): mean eval return vs env
+    steps with a 95 % CI band; dotted lines at the stage boundaries (multiples of ``width``)."""
     envs = _envs(groups)
     fig = _figure(figsize=(6.5 * len(envs), 4.8))
     axes = fig.subplots(1, len(envs), squeeze=False)[0]
@@ -549,9 +554,10 @@ def fig_learning_curves(
             for b in np.arange(width, last + 1, width):
                 ax.axvline(b, color="0.6", lw=0.6, ls=":", zorder=0)
         if bottom is not None:
-            top = max([*tops, bottom + 50.0])
-            ax.set_ylim(bottom, top + 0.05 * (top - bottom))
-            ax.set_title(f"{env}: y from {bottom:g} (warm-up below the axis)", fontsize=10)
+            low = bottom[env]
+            top = max([*tops, low + 50.0])
+            ax.set_ylim(low, top + 0.05 * (top - low))
+            ax.set_title(f"{env}: y from {low:g} (early returns below the axis)", fontsize=10)
         else:
             ax.set_title(f"{env}: mean over seeds, band = 95 % bootstrap CI", fontsize=10)
         ax.set_xlabel("environment steps")
@@ -857,7 +863,8 @@ def protocol(
     episodes = sorted({str(r.eval_episodes) for rs in groups.values() for r in rs})
     every = sorted({r.eval_every for rs in groups.values() for r in rs})
     return {
-        "eval_policy": "deterministic (tanh of the actor mean, no sampling)",
+        "eval_policy": "deterministic, no sampling (Box: tanh of the actor mean; Discrete: the "
+        "most probable action)",
         "episodes_per_eval": episodes,
         "eval_every": every,
         "seeds": {f"{a} / {e}": [r.seed for r in rs] for (a, e), rs in groups.items()},
@@ -943,6 +950,11 @@ def build_report(
     if len(_envs(groups)) > 1:
         data["performance_profile"] = profile_data(groups)
     return runs, data
+
+
+def _zoom_text(data: dict[str, Any]) -> str:
+    per_env = data["steps_to_threshold"]["threshold"]
+    return ", ".join(f"{e}: {zoom_bottom(t['value']):g}" for e, t in per_env.items())
 
 
 def _thresholds_text(per_env: dict[str, dict[str, Any]]) -> str:
@@ -1135,7 +1147,8 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
     lines += ["## Figures", ""]
     captions = {
         "fig8": "Fig. 8: mean evaluation return vs env steps, band = 95 % bootstrap CI over seeds",
-        "fig9": f"Fig. 9: as Fig. 8 with the y-axis from {ZOOM_BOTTOM:g}",
+        "fig9": "Fig. 9: as Fig. 8 with the y-axis from each env's threshold − "
+        f"max(|threshold|/2, 50) ({_zoom_text(data)})",
         "fig11": "Fig. 11: κ, K and the normalised bias b̃ = (Q̄ − R̄)/ν (> 0: overestimation) "
         "of calibrated runs; thin: each seed, bold: mean",
         "bias": "Critic-bias probe: (Q̄ − R̄)/max(|R̄|, 10) on stochastic rollouts "
@@ -1171,7 +1184,8 @@ def write_report(
     figures: dict[str, str] = {}
     fig_learning_curves(groups, cmap, out_dir / FIGURES["fig8"], width=stage)
     figures["fig8"] = FIGURES["fig8"]
-    fig_learning_curves(groups, cmap, out_dir / FIGURES["fig9"], bottom=ZOOM_BOTTOM, width=stage)
+    zoom = {e: zoom_bottom(t["value"]) for e, t in data["steps_to_threshold"]["threshold"].items()}
+    fig_learning_curves(groups, cmap, out_dir / FIGURES["fig9"], bottom=zoom, width=stage)
     figures["fig9"] = FIGURES["fig9"]
     fig_stage_table(data["table1"]["envs"], stage, out_dir / FIGURES["fig10"])
     figures["fig10"] = FIGURES["fig10"]
