@@ -1,6 +1,6 @@
 """``stqe sweep``: specs, a local sweep end to end, idempotent re-runs, resume, failures, Ray.
 
-Real components at tiny sizes (16-unit networks, 200-600 env steps): runs train in spawned
+Real components at tiny sizes (16-unit networks, 200-1400 env steps): runs train in spawned
 worker processes (local backend) or Ray tasks on a real local Ray runtime.
 """
 
@@ -268,11 +268,17 @@ def test_steps_may_grow(local_sweep: tuple[list[str], Path]) -> None:
 
 
 # ============================================================ 3. killed runs continue exactly
+#: Steps of the interrupted run: long enough that the resumed run cannot finish between the test
+#: seeing its progress and the sweep's SIGINT reaching it, even on an idle machine (~200 env
+#: steps/s here: the last checkpoint before the kill may be late, leaving only the tail to run).
+LONG = 1400
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """SAC seed 0, 600 steps, never interrupted (run in this process)."""
+    """SAC seed 0, LONG steps, never interrupted (run in this process)."""
     run = tmp_path_factory.mktemp("reference") / "sac/Pendulum-v1/s0"
-    cfg = make_config("sac", "Pendulum-v1", seed=0, **{**TINY, "steps": 600})
+    cfg = make_config("sac", "Pendulum-v1", seed=0, **{**TINY, "steps": LONG})
     res = run_one(str(run), cfg.to_dict(), 1, tensorboard=False)
     assert res["status"] == "finished", res
     return run
@@ -300,7 +306,7 @@ def test_killed_run_resumes_and_a_stopped_sweep_continues_exactly(
 ) -> None:
     out = tmp_path / "sweep"
     run = out / "sac/Pendulum-v1/s0"
-    tiny = flags(steps=600)
+    tiny = flags(steps=LONG)
     # a run of the sweep started by hand with `stqe train`, SIGKILLed after its first checkpoint
     cmd = [sys.executable, "-m", "stqe", "train", "--algo", "sac", "--seed", "0", "--out"]
     cmd += [str(run.parent), "--name", "s0", "--no-progress", *tiny]
@@ -341,7 +347,7 @@ def test_killed_run_resumes_and_a_stopped_sweep_continues_exactly(
     # the same command again finishes it: logs as if it had never been stopped
     assert main(argv) == 0
     row = _rows(out)["sac/Pendulum-v1/s0"]
-    assert (row["status"], row["action"], row["env_step"]) == ("finished", "resumed", 600), row
+    assert (row["status"], row["action"], row["env_step"]) == ("finished", "resumed", LONG), row
     _assert_same_logs(reference, run)
 
 
