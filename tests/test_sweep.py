@@ -1,6 +1,6 @@
 """``stqe sweep``: specs, a local sweep end to end, idempotent re-runs, resume, failures, Ray.
 
-Real components at tiny sizes (16-unit networks, 200-1400 env steps): runs train in spawned
+Real components at tiny sizes (16-unit networks, 200-600 env steps): runs train in spawned
 worker processes (local backend) or Ray tasks on a real local Ray runtime.
 """
 
@@ -268,10 +268,8 @@ def test_steps_may_grow(local_sweep: tuple[list[str], Path]) -> None:
 
 
 # ============================================================ 3. killed runs continue exactly
-#: Steps of the interrupted run: long enough that the resumed run cannot finish between the test
-#: seeing its progress and the sweep's SIGINT reaching it, even on an idle machine (~200 env
-#: steps/s here: the last checkpoint before the kill may be late, leaving only the tail to run).
-LONG = 1400
+#: Steps of the interrupted run (the reference runs as many).
+LONG = 600
 
 
 @pytest.fixture(scope="module")

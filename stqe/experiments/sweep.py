@@ -389,11 +389,15 @@ class Sweep:
     def _execute(self, todo: list[int]) -> int | None:
         backend = self._backend()
         stopped: int | None = None
-        previous = None
+        previous = previous_int = None
         try:
             previous = signal.signal(signal.SIGTERM, _raise_stop)
+            # SIGINT explicitly too: a sweep started from a script with `&` inherits SIGINT
+            # ignored (POSIX shells ignore it for background commands), and `kill -INT` of
+            # the sweep must still stop it with checkpoints
+            previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
         except ValueError:  # not the main thread
-            previous = None
+            previous = previous_int = None
         try:
             for i in todo:
                 s = self.states[i]
@@ -425,6 +429,8 @@ class Sweep:
         finally:
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
+            if previous_int is not None:
+                signal.signal(signal.SIGINT, previous_int)
             backend.close()
         return stopped
 
