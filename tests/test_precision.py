@@ -107,8 +107,8 @@ def test_bf16_update_equals_fp32_within_tolerance_on_a_fixed_batch(tiny_config):
         out[name] = (closs, cgrads, aloss, agrads)
     c32, g32, a32, h32 = out["fp32"]
     c16, g16, a16, h16 = out["bf16"]
-    assert abs(float(c16 - c32)) <= 0.01 * abs(float(c32))
-    assert abs(float(a16 - a32)) <= 0.01 * abs(float(a32)) + 1e-3
+    assert abs((c16 - c32).item()) <= 0.01 * abs(c32.item())
+    assert abs((a16 - a32).item()) <= 0.01 * abs(a32.item()) + 1e-3
     for grads16, grads32 in ((g16, g32), (h16, h32)):
         assert max(_rel(x, y) for x, y in zip(grads16, grads32, strict=True)) < 0.10
         whole = _rel(
