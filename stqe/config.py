@@ -143,7 +143,9 @@ class OptimConfig:
 class RunConfig:
     """The training run: environment, schedule, logging."""
 
-    env: str = _f("Pendulum-v1", "Gymnasium environment id (bounded Box action space)")
+    env: str = _f(
+        "Pendulum-v1", "Gymnasium environment id (a bounded Box or a Discrete action space)"
+    )
     steps: int = _f(20_000, "total environment steps")
     seed: int = _f(0, "random seed (torch, numpy, environments)")
     warmup: int = _f(5000, "uniform-random env steps before the policy acts; no updates before")
