@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from test_envs import RecordingEnv
 from test_resume import _assert_same_run
 
 import stqe
@@ -197,19 +198,13 @@ def test_every_supported_preset_trains_on_a_discrete_env(tiny_overrides, env_id,
     loaded.close()
 
 
-class _ShiftedActions(gym.Env):
-    """Discrete(3, start=-1): actions −1, 0, 1; remembers what it receives."""
+class _ShiftedActions(RecordingEnv):
+    """Discrete(3, start=-1): actions −1, 0, 1; remembers what it receives (episodes of 10)."""
 
     def __init__(self) -> None:
+        super().__init__()
         self.action_space = gym.spaces.Discrete(3, start=-1)
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.received: list[int] = []
-        self.t = 0
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.t = 0
-        return np.zeros(2, np.float32), {}
+        self.received: list[int] = []  # type: ignore[assignment]
 
     def step(self, action):
         assert self.action_space.contains(action), action
