@@ -307,16 +307,12 @@ def seed_group(
 ) -> SeedGroupTrainer:
     """A group of fresh trainers, one per seed, in ``run_dir(default_name, seed)``
     (default name ``ALGO_ENV_sSEED``); trainers already built are closed if one fails."""
-    from stqe.envs import check_spaces, make_env
+    from stqe.envs import spaces_of
     from stqe.presets import make_config
     from stqe.trainer import Trainer
 
-    probe = make_env(env)  # refuse a Discrete env before any run directory is made
-    try:
-        if check_spaces(probe).discrete:
-            raise StqeError(_DISCRETE)
-    finally:
-        probe.close()
+    if spaces_of(env).discrete:  # refuse a Discrete env before any run directory is made
+        raise StqeError(_DISCRETE)
     trainers: list[Trainer] = []
     try:
         for seed in seeds:

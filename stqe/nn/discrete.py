@@ -7,6 +7,8 @@ the state), so the soft value Σ_a π(a|s)(Q(s, a) − α log π(a|s)) is an exa
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor, nn
 
@@ -71,10 +73,10 @@ def at_actions(q: Tensor, act: Tensor) -> Tensor:
     return q.gather(2, idx).squeeze(2)
 
 
-def per_action(fn: object, q: Tensor) -> Tensor:
+def per_action(fn: Callable[[Tensor], Tensor], q: Tensor) -> Tensor:
     """Apply a member-reducing rule function (E, B', K) -> (B', …) to every action separately:
     q (E, B, n, K) is viewed as (E, B·n, K), so the rule reduces over members (and heads) for
     each (sample, action) pair; returns (B, n, …)."""
     e, b, n, k = q.shape
-    out = fn(q.reshape(e, b * n, k))  # type: ignore[operator]
+    out = fn(q.reshape(e, b * n, k))
     return out.reshape(b, n, *out.shape[1:])
