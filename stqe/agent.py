@@ -22,6 +22,7 @@ from stqe.nn import EnsembleCritic, TanhGaussianActor
 from stqe.nn.compiling import compile_critic
 from stqe.replay import Batch, ReplayBuffer
 from stqe.rules import DropRule, Rule, build_rule
+from stqe.runtime import resolve_precision
 
 
 def make_agent(cfg: Config, spaces: Any, device: torch.device) -> Agent:
@@ -65,7 +66,7 @@ class Agent:
         self.critic_opt = make_adam(self.critic.online_parameters(), o.lr)
         self.actor_opt = make_adam(list(self.actor.parameters()), o.lr)
         self.alpha_opt = make_adam([self.log_alpha], o.lr)
-        self._bf16 = o.precision == "bf16"
+        self._bf16 = resolve_precision(o.precision, device) == "bf16"
         # The critic passes of the critic steps: the modules, or with ``compile`` compiled
         # wrappers of them, built at the first critic step (nn/compiling.py).
         self._online_net: Any = self.critic.online

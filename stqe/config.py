@@ -128,8 +128,9 @@ class OptimConfig:
         "fp32",
         "matmuls of the updates: bf16 runs the critic and actor passes under bfloat16 autocast "
         "(CPU AMX, CUDA) with fp32 master weights and Adam state; targets, the sort-and-drop and "
-        "the losses stay fp32",
-        ("fp32", "bf16"),
+        "the losses stay fp32; auto is bf16 on a CPU with AMX (the only CPUs where it measured "
+        "faster), else fp32; a run records the precision it used",
+        ("auto", "fp32", "bf16"),
     )
     compile: bool = _f(
         False,

@@ -65,3 +65,34 @@ def configure_cpu(threads: int = 0) -> None:
     if threads > 0:
         torch.set_num_threads(threads)
     tune_malloc()
+
+
+# ---------------------------------------------------------------------------- precision "auto"
+#: oneDNN ISA caps (ONEDNN_MAX_CPU_ISA) that still allow AMX tiles
+_AMX_CAPS = ("ALL", "DEFAULT", "AVX512_CORE_AMX", "AVX512_CORE_AMX_FP16", "AVX10_1_512_AMX")
+
+
+def cpu_has_amx() -> bool:
+    """Whether this CPU runs bf16 matmuls on AMX tiles (Intel Sapphire Rapids and later) and
+    oneDNN is not capped below them with ``ONEDNN_MAX_CPU_ISA``."""
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA", "ALL").upper()
+    if cap not in _AMX_CAPS:
+        return False
+    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)  # torch >= 2.2; private
+    try:
+        return bool(probe()) if probe is not None else False
+    except RuntimeError:
+        return False
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """The precision a run uses: ``auto`` is bf16 on a CPU with AMX, else fp32.
+
+    Measured (benchmarks/precision_isa.py, STQE env step on one machine with oneDNN capped):
+    bf16 is 1.6× faster than fp32 with AMX, 0.74× with AVX512-BF16 only, 0.36× with AVX-512
+    only, and a bf16 batched matmul is ~100× slower than fp32 on AVX2, where torch runs it in
+    its own fallback kernel. On CUDA ``auto`` is fp32: bf16 speed there is not measured yet
+    (``--precision bf16`` uses the tensor cores of sm80+ GPUs)."""
+    if precision != "auto":
+        return precision
+    return "bf16" if device.type == "cpu" and cpu_has_amx() else "fp32"

@@ -60,7 +60,7 @@ from stqe.errors import StqeError
 from stqe.evaluation import bias_probe, episode_cap, evaluate
 from stqe.logger import RunLogger
 from stqe.replay import ReplayBuffer
-from stqe.runtime import configure_cpu
+from stqe.runtime import configure_cpu, resolve_precision
 from stqe.seeding import ProbeStreams, bitgen_state, eval_seeds, set_bitgen_state
 from stqe.status import STATUS_FILE, RunLock, read_status, write_status
 
@@ -212,6 +212,8 @@ class Trainer:
         spec = r.env if env is None else env
         self.env_source = env_source(spec)
         self.device = resolve_device(r.device)
+        # config.json and checkpoints record the precision that ran, never "auto"
+        cfg.optim.precision = resolve_precision(cfg.optim.precision, self.device)
         self.env = make_env(spec)
         self.eval_env = make_eval_env(spec, self.env)
         self.spaces = check_spaces(self.env)

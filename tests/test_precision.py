@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -10,7 +11,11 @@ import torch
 
 from stqe import SAC, STQE, StqeError
 from stqe.agent import Agent
+from stqe.experiments.sweep import config_conflicts
+from stqe.presets import make_config
 from stqe.replay import Batch
+from stqe.runtime import cpu_has_amx, resolve_precision
+from stqe.trainer import Trainer
 
 
 def _agent(tiny_config, precision: str, algo: str = "aqe") -> Agent:
@@ -74,7 +79,7 @@ def test_fp32_is_the_default_and_bf16_runs_end_to_end(tiny_overrides):
 
 
 def test_unknown_precision_is_refused(tiny_overrides):
-    with pytest.raises(StqeError, match="precision must be one of fp32, bf16"):
+    with pytest.raises(StqeError, match="precision must be one of auto, fp32, bf16"):
         SAC("Pendulum-v1", precision="fp16", **tiny_overrides)
 
 
@@ -116,3 +121,39 @@ def test_bf16_update_equals_fp32_within_tolerance_on_a_fixed_batch(tiny_config):
         )
         assert whole < 0.05
     assert not all(torch.equal(x, y) for x, y in zip(g16, g32, strict=True))  # really bf16
+
+
+# ---------------------------------------------------------------------------- precision "auto"
+def test_auto_is_bf16_only_on_a_cpu_with_amx(monkeypatch):
+    cpu = torch.device("cpu")
+    assert resolve_precision("fp32", cpu) == "fp32"
+    assert resolve_precision("bf16", torch.device("cuda")) == "bf16"  # explicit stays explicit
+    assert resolve_precision("auto", cpu) == ("bf16" if cpu_has_amx() else "fp32")
+    assert resolve_precision("auto", torch.device("cuda")) == "fp32"  # not measured on CUDA
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_BF16")  # oneDNN held below AMX
+    assert not cpu_has_amx()
+    assert resolve_precision("auto", cpu) == "fp32"
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "avx2")
+    assert resolve_precision("auto", cpu) == "fp32"
+
+
+def test_an_auto_run_records_the_precision_it_used(tmp_path, tiny_config):
+    cfg = tiny_config("sac", precision="auto")
+    t = Trainer(cfg, run_dir=tmp_path / "run", tensorboard=False)
+    want = "bf16" if cpu_has_amx() else "fp32"
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["optim"]["precision"] == t.cfg.optim.precision == want
+    assert t.agent._bf16 == (want == "bf16")
+    t.close()
+
+
+def test_a_sweep_asking_for_auto_continues_a_run_in_either_precision():
+    for ran in ("fp32", "bf16"):
+        old = make_config("sac", "Pendulum-v1", precision=ran).to_dict()
+        assert (
+            config_conflicts(old, make_config("sac", "Pendulum-v1", precision="auto").to_dict())
+            == []
+        )
+    old = make_config("sac", "Pendulum-v1", precision="fp32").to_dict()
+    new = make_config("sac", "Pendulum-v1", precision="bf16").to_dict()
+    assert config_conflicts(old, new) == ["precision='bf16' (the run has precision='fp32')"]

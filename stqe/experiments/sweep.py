@@ -60,6 +60,8 @@ def config_conflicts(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     for name in a:
         if name in RUNTIME_FIELDS or a[name] == b[name]:
             continue
+        if name == "precision" and b[name] == "auto":  # the run keeps the precision it ran in
+            continue
         if name == "steps":
             if b[name] < a[name]:
                 out.append(f"steps={b[name]} (the run has steps={a[name]}; steps may only grow)")

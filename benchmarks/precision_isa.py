@@ -1,0 +1,217 @@
+"""Does bf16 pay without AMX? fp32 vs bf16 env steps of the STQE preset under capped CPU ISAs.
+
+``precision = "auto"`` (docs/speed.md) picks bf16 only where it measured faster. This machine
+has AMX, AVX512-BF16 and AVX-512; oneDNN, which runs torch's bf16 matmuls on x86, can be held
+below a level with ``ONEDNN_MAX_CPU_ISA``, so one machine stands in for older CPUs:
+
+- ``ALL``: no cap (AMX tiles: Sapphire Rapids and later),
+- ``AVX512_CORE_BF16``: AVX512-BF16 dot products, no AMX (Cooper Lake, Zen 4),
+- ``AVX512_CORE``: AVX-512 without bf16 instructions (Skylake-SP to Ice Lake),
+- ``AVX2``: no AVX-512 (most laptops; see the caveat below).
+
+Each cap runs in a fresh process (oneDNN reads the variable once) that builds two STQE trainers
+on Pendulum-v1 (fp32 and bf16, same seed), runs the 5000-step random warm-up and a few updates,
+then times ``--iters`` env steps of each, interleaved, ``--reps`` times; it also times a 2048²
+matmul in both dtypes and records which oneDNN kernel ran a bf16 (10, 256, 256) batched matmul
+(``ONEDNN_VERBOSE``). Caveat: torch decides whether to hand a bf16 matmul to oneDNN from the CPU's
+own flags (AVX-512 present), so on a real AVX2-only CPU torch runs bf16 matmuls in its own
+fallback kernels, not oneDNN's AVX2 ones; the ``AVX2`` row is a stand-in, not that machine.
+
+    python benchmarks/precision_isa.py --threads 2 --reps 7 --iters 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+CAPS = ("ALL", "AVX512_CORE_BF16", "AVX512_CORE", "AVX2")
+#: env steps are not timed where a bf16 batched matmul is this many times slower than fp32
+SKIP_RATIO = 10.0
+
+
+def gemm_gflops(dtype: object, n: int = 2048, reps: int = 10) -> float:
+    """Median n×n matmul rate after 10 warm-up calls."""
+    import torch
+
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)  # type: ignore[arg-type]
+    for _ in range(10):
+        a @ b
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        ts.append(time.perf_counter() - t)
+    return 2 * n**3 / statistics.median(ts) / 1e9
+
+
+def kernel_of_bf16_bmm() -> str:
+    """The oneDNN implementation that runs a bf16 (10, 256, 256) batched matmul, read from
+    ONEDNN_VERBOSE in a subprocess (the variable is read when oneDNN starts)."""
+    code = (
+        "import torch\n"
+        "a = torch.randn(10, 256, 256, dtype=torch.bfloat16)\n"
+        "for _ in range(2): torch.bmm(a, a)\n"
+    )
+    env = dict(os.environ, ONEDNN_VERBOSE="1")
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    ).stdout
+    for line in out.splitlines():
+        parts = line.split(",")  # onednn_verbose,v1,primitive,exec,cpu,matmul,IMPL,...
+        if "exec" in parts and "matmul" in parts[:-1]:
+            return parts[parts.index("matmul") + 1]  # e.g. brg_matmul:avx10_1_512_amx
+    return "not oneDNN (torch's own kernel)"
+
+
+def bmm_ms(dtype: object, reps: int = 10) -> float:
+    """Median time of one (10, 256, 256) batched matmul: an ensemble layer's product."""
+    import torch
+
+    x = torch.randn(10, 256, 256, dtype=dtype)  # type: ignore[arg-type]
+    for _ in range(3):
+        torch.bmm(x, x)
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        torch.bmm(x, x)
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts) * 1e3
+
+
+def child(a: argparse.Namespace) -> dict:
+    """Timings under the cap this process was started with."""
+    import torch
+
+    from stqe.presets import make_config
+    from stqe.runtime import configure_cpu
+    from stqe.trainer import Trainer
+
+    configure_cpu(a.threads)
+    bmm = {"fp32": bmm_ms(torch.float32), "bf16": bmm_ms(torch.bfloat16)}
+    base = {
+        "bmm_ms": {k: round(v, 3) for k, v in bmm.items()},
+        "bf16_bmm_kernel": kernel_of_bf16_bmm(),
+    }
+    if bmm["bf16"] > SKIP_RATIO * bmm["fp32"]:  # an env step would take many seconds
+        return base | {"ms_median": None, "bf16_speedup": round(bmm["fp32"] / bmm["bf16"], 3)}
+    trainers = {}
+    for precision in ("fp32", "bf16"):
+        cfg = make_config(
+            "stqe",
+            "Pendulum-v1",
+            device="cpu",
+            threads=a.threads,
+            precision=precision,
+            eval_every=10**9,
+            checkpoint_every=10**9,
+            plots=False,
+        )
+        t = Trainer(cfg, tensorboard=False)
+        t.run_until(cfg.run.warmup + 5)
+        trainers[precision] = t
+    times: dict[str, list[float]] = {k: [] for k in trainers}
+    for _ in range(a.reps):
+        for name, t in trainers.items():
+            t0 = time.perf_counter()
+            for _ in range(a.iters):
+                t.step()
+            times[name].append((time.perf_counter() - t0) / a.iters * 1e3)
+    for t in trainers.values():
+        t.close()
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return base | {
+        "ms_median": {k: round(v, 2) for k, v in med.items()},
+        "ms_all": {k: [round(x, 2) for x in v] for k, v in times.items()},
+        "bf16_speedup": round(med["fp32"] / med["bf16"], 2),
+        "gemm_gflops": {
+            "fp32": round(gemm_gflops(torch.float32), 1),
+            "bf16": round(gemm_gflops(torch.bfloat16), 1),
+        },
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--reps", type=int, default=7, help="timed repetitions per precision")
+    p.add_argument("--iters", type=int, default=10, help="env steps per repetition")
+    p.add_argument("--caps", nargs="+", default=list(CAPS), choices=CAPS)
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.child:
+        print(json.dumps(child(a)))
+        return
+    rows = {}
+    for cap in a.caps:
+        env = dict(os.environ)
+        env.pop("ONEDNN_MAX_CPU_ISA", None)
+        if cap != "ALL":
+            env["ONEDNN_MAX_CPU_ISA"] = cap
+        args = [sys.executable, __file__, "--child", "--threads", str(a.threads)]
+        args += ["--reps", str(a.reps), "--iters", str(a.iters)]
+        out = subprocess.run(args, env=env, capture_output=True, text=True)
+        if out.returncode != 0:
+            raise SystemExit(f"cap {cap} failed:\n{out.stderr[-2000:]}")
+        rows[cap] = json.loads(out.stdout.strip().splitlines()[-1])
+        r = rows[cap]
+        b = r["bmm_ms"]
+        step = (
+            f"env step fp32 {r['ms_median']['fp32']:.1f} ms, bf16 {r['ms_median']['bf16']:.1f} ms"
+            if r["ms_median"]
+            else "env step not timed"
+        )
+        print(
+            f"{cap:>17}: bmm fp32 {b['fp32']:.2f} ms, bf16 {b['bf16']:.2f} ms; {step} "
+            f"(bf16 {r['bf16_speedup']}x); kernel {r['bf16_bmm_kernel']}",
+            flush=True,
+        )
+    import torch
+
+    doc = {
+        "command": "python benchmarks/precision_isa.py " + " ".join(sys.argv[1:]),
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+        "torch": torch.__version__,
+        "what": "STQE preset (N=10, G=5) env steps on Pendulum-v1 after warm-up, median ms",
+        "caps": rows,
+    }
+    out_dir = HERE / "results"
+    tmp = out_dir / "precision_isa.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp.replace(out_dir / "precision_isa.json")
+    lines = [
+        "# bf16 vs fp32 under capped CPU ISAs (STQE preset env step)",
+        "",
+        f"`{doc['command']}` — {doc['machine']}, torch {doc['torch']}. The ISA is capped with",
+        "`ONEDNN_MAX_CPU_ISA` (oneDNN runs torch's bf16 matmuls); medians of interleaved",
+        "repetitions in one process per cap. The AVX2 row is a stand-in: on a real AVX2-only CPU",
+        "torch does not use oneDNN for bf16 matmuls (benchmarks/precision_isa.py).",
+        "",
+        f"Env steps are not timed where a bf16 (10, 256, 256) bmm is over {SKIP_RATIO:g}× slower",
+        "than fp32 (the speed-up column is then the bmm's).",
+        "",
+        "| ISA cap | bmm fp32 ms | bmm bf16 ms | env step fp32 ms | env step bf16 ms "
+        "| bf16 speed-up | oneDNN kernel of the bf16 bmm |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for cap, r in rows.items():
+        m = r["ms_median"] or {"fp32": "not timed", "bf16": "not timed"}
+        lines.append(
+            f"| {cap} | {r['bmm_ms']['fp32']} | {r['bmm_ms']['bf16']} | {m['fp32']} | "
+            f"{m['bf16']} | {r['bf16_speedup']}× | `{r['bf16_bmm_kernel']}` |"
+        )
+    tmp = out_dir / "precision_isa.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(out_dir / "precision_isa.md")
+
+
+if __name__ == "__main__":
+    main()
