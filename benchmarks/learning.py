@@ -138,10 +138,16 @@ def main() -> None:
         action="store_true",
         help="only rebuild the results files from the existing run directories",
     )
+    p.add_argument(
+        "--precision",
+        default="fp32",
+        choices=("auto", "fp32", "bf16"),
+        help="precision of every run (default fp32: the committed learning results are fp32)",
+    )
     p.add_argument("--note", default="", help="free text added to the results files")
     p.add_argument("extra", nargs=argparse.REMAINDER, help="-- then extra stqe train flags")
     a = p.parse_args()
-    extra = a.extra[1:] if a.extra[:1] == ["--"] else a.extra
+    extra = ["--precision", a.precision] + (a.extra[1:] if a.extra[:1] == ["--"] else a.extra)
     out = HERE / "runs" / a.tag
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(algo, s) for algo in a.algos for s in a.seeds]
