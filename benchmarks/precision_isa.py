@@ -13,9 +13,9 @@ Each cap runs in a fresh process (oneDNN reads the variable once) that builds tw
 on Pendulum-v1 (fp32 and bf16, same seed), runs the 5000-step random warm-up and a few updates,
 then times ``--iters`` env steps of each, interleaved, ``--reps`` times; it also times a 2048²
 matmul in both dtypes and records which oneDNN kernel ran a bf16 (10, 256, 256) batched matmul
-(``ONEDNN_VERBOSE``). Caveat: torch decides whether to hand a bf16 matmul to oneDNN from the CPU's
-own flags (AVX-512 present), so on a real AVX2-only CPU torch runs bf16 matmuls in its own
-fallback kernels, not oneDNN's AVX2 ones; the ``AVX2`` row is a stand-in, not that machine.
+(``ONEDNN_VERBOSE``). Under the ``AVX2`` cap no oneDNN kernel runs at all: torch falls back to
+its own bf16 matmul kernel, as on a CPU without AVX-512; that row is still a stand-in, measured
+on this CPU's cores, not on such a machine.
 
     python benchmarks/precision_isa.py --threads 2 --reps 7 --iters 10
 """
@@ -192,8 +192,8 @@ def main() -> None:
         "",
         f"`{doc['command']}` — {doc['machine']}, torch {doc['torch']}. The ISA is capped with",
         "`ONEDNN_MAX_CPU_ISA` (oneDNN runs torch's bf16 matmuls); medians of interleaved",
-        "repetitions in one process per cap. The AVX2 row is a stand-in: on a real AVX2-only CPU",
-        "torch does not use oneDNN for bf16 matmuls (benchmarks/precision_isa.py).",
+        "repetitions in one process per cap. Under the AVX2 cap no oneDNN kernel ran (torch's own",
+        "bf16 fallback, as on a CPU without AVX-512); rows are stand-ins measured on this CPU.",
         "",
         f"Env steps are not timed where a bf16 (10, 256, 256) bmm is over {SKIP_RATIO:g}× slower",
         "than fp32 (the speed-up column is then the bmm's).",
