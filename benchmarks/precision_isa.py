@@ -38,21 +38,6 @@ CAPS = ("ALL", "AVX512_CORE_BF16", "AVX512_CORE", "AVX2")
 SKIP_RATIO = 10.0
 
 
-def gemm_gflops(dtype: object, n: int = 2048, reps: int = 10) -> float:
-    """Median n×n matmul rate after 10 warm-up calls."""
-    import torch
-
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)  # type: ignore[arg-type]
-    for _ in range(10):
-        a @ b
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        a @ b
-        ts.append(time.perf_counter() - t)
-    return 2 * n**3 / statistics.median(ts) / 1e9
-
-
 def kernel_of_bf16_bmm() -> str:
     """The oneDNN implementation that runs a bf16 (10, 256, 256) batched matmul, read from
     ONEDNN_VERBOSE in a subprocess (the variable is read when oneDNN starts)."""
@@ -90,6 +75,7 @@ def bmm_ms(dtype: object, reps: int = 10) -> float:
 def child(a: argparse.Namespace) -> dict:
     """Timings under the cap this process was started with."""
     import torch
+    from speed import gemm_gflops, interleaved_ms  # benchmarks/speed.py, next to this file
 
     from stqe.presets import make_config
     from stqe.runtime import configure_cpu
@@ -118,13 +104,7 @@ def child(a: argparse.Namespace) -> dict:
         t = Trainer(cfg, tensorboard=False)
         t.run_until(cfg.run.warmup + 5)
         trainers[precision] = t
-    times: dict[str, list[float]] = {k: [] for k in trainers}
-    for _ in range(a.reps):
-        for name, t in trainers.items():
-            t0 = time.perf_counter()
-            for _ in range(a.iters):
-                t.step()
-            times[name].append((time.perf_counter() - t0) / a.iters * 1e3)
+    times = interleaved_ms({k: t.step for k, t in trainers.items()}, a.reps, a.iters)
     for t in trainers.values():
         t.close()
     med = {k: statistics.median(v) for k, v in times.items()}
@@ -133,8 +113,8 @@ def child(a: argparse.Namespace) -> dict:
         "ms_all": {k: [round(x, 2) for x in v] for k, v in times.items()},
         "bf16_speedup": round(med["fp32"] / med["bf16"], 2),
         "gemm_gflops": {
-            "fp32": round(gemm_gflops(torch.float32), 1),
-            "bf16": round(gemm_gflops(torch.bfloat16), 1),
+            "fp32": round(gemm_gflops(reps=10, dtype=torch.float32), 1),
+            "bf16": round(gemm_gflops(reps=10, dtype=torch.bfloat16), 1),
         },
     }
 

@@ -34,6 +34,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
@@ -131,6 +132,21 @@ def gemm_gflops(n: int = 2048, reps: int = 20, dtype: torch.dtype = torch.float3
     return 2 * n**3 / statistics.median(ts) / 1e9
 
 
+def interleaved_ms(
+    fns: Mapping[str, Callable[[], object]], reps: int, iters: int
+) -> dict[str, list[float]]:
+    """Milliseconds per call of each function: ``reps`` rounds, each calling every function
+    ``iters`` times in turn, so the machine's drifts hit all of them alike."""
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(reps):
+        for name, f in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(iters):
+                f()
+            times[name].append((time.perf_counter() - t0) / iters * 1e3)
+    return times
+
+
 def update_flops(target_members: int) -> float:
     """GEMM FLOPs of one critic update: target pass (+ next-action actor pass), online pass,
     backward (weight grads everywhere, input grads except the first layer)."""
@@ -194,13 +210,7 @@ def env_steps(a: argparse.Namespace, peak: float, peak16: float) -> dict[str, di
             for _ in range(5):
                 t.step()
             trainers[name] = t
-        times: dict[str, list[float]] = {k: [] for k in trainers}
-        for _ in range(a.env_reps):
-            for name, t in trainers.items():
-                t0 = time.perf_counter()
-                for _ in range(a.env_iters):
-                    t.step()
-                times[name].append((time.perf_counter() - t0) / a.env_iters * 1e3)
+        times = interleaved_ms({k: t.step for k, t in trainers.items()}, a.env_reps, a.env_iters)
         for t in trainers.values():
             t.close()
         med = {k: statistics.median(v) for k, v in times.items()}
@@ -296,16 +306,10 @@ def main() -> None:
             "vectorized_bf16": lambda ag=agent16, b=batch, al=alpha: ag.critic_step(b, al),
             "loop": lambda lp=loop, b=batch, al=alpha, r=rule: lp.update(b, al, r),
         }
-        times: dict[str, list[float]] = {k: [] for k in variants}
         for f in variants.values():  # warm-up
             for _ in range(5):
                 f()
-        for _ in range(a.reps):  # interleaved A/B repetitions
-            for name, f in variants.items():
-                t = time.perf_counter()
-                for _ in range(a.iters):
-                    f()
-                times[name].append((time.perf_counter() - t) / a.iters * 1e3)
+        times = interleaved_ms(variants, a.reps, a.iters)  # interleaved A/B repetitions
         med = {k: statistics.median(v) for k, v in times.items()}
         flops = update_flops(tm)
         results[algo] = {
