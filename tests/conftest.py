@@ -28,6 +28,7 @@ TINY: dict[str, Any] = dict(
     log_every=100_000,
     device="cpu",
     plots=False,
+    precision="fp32",  # hardware-independent numbers; test_precision covers bf16 and auto
 )
 
 

@@ -30,7 +30,7 @@ def test_pendulum_learns(cls, steps, threshold, extra):
 
 def test_stqe_drop_count_moves():
     """K must leave its start value during a short STQE run (the calibrator is live)."""
-    model = STQE("Pendulum-v1", seed=0, device="cpu", probe_episodes=0)
+    model = STQE("Pendulum-v1", seed=0, device="cpu", probe_episodes=0, precision="fp32")
     seen = set()
     for _ in range(8):
         model.learn(1000)
@@ -42,7 +42,9 @@ def test_stqe_drop_count_moves():
 def test_discrete_sac_learns_cartpole():
     """SAC-discrete balances CartPole-v1 (docs/discrete.md): well above the ~22 of a random
     policy after 15k steps with the preset's defaults and a 1000-step warm-up."""
-    model = SAC("CartPole-v1", seed=0, device="cpu", probe_episodes=0, warmup=1000)
+    model = SAC(
+        "CartPole-v1", seed=0, device="cpu", probe_episodes=0, warmup=1000, precision="fp32"
+    )
     model.learn(15_000)
     mean, _ = model.evaluate(episodes=10)
     assert mean >= 200.0, f"SAC reached only {mean:.1f} on CartPole-v1 after 15000 steps"

@@ -137,7 +137,7 @@ TINY_FLAGS = [
     "--critic-hidden", "32", "32", "--actor-hidden", "32", "32", "--batch-size", "32",
     "--warmup", "100", "--buffer-size", "10000", "--eval-every", "200", "--eval-episodes", "1",
     "--probe-episodes", "1", "--log-every", "100", "--no-plots", "--no-progress",
-    "--device", "cpu", "--ensemble-size", "3", "--utd", "2",
+    "--device", "cpu", "--ensemble-size", "3", "--utd", "2", "--precision", "fp32",
 ]  # fmt: skip
 
 

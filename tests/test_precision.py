@@ -70,6 +70,7 @@ def test_bf16_update_keeps_fp32_master_weights_and_optimiser_state(tiny_config):
 
 
 def test_fp32_is_the_default_and_bf16_runs_end_to_end(tiny_overrides):
+    del tiny_overrides["precision"]
     kw = {**tiny_overrides, "ensemble_size": 4}
     assert STQE("Pendulum-v1", tensorboard=False, **kw).config.optim.precision == "fp32"
     model = SAC("Pendulum-v1", tensorboard=False, precision="bf16", **tiny_overrides)
@@ -80,7 +81,7 @@ def test_fp32_is_the_default_and_bf16_runs_end_to_end(tiny_overrides):
 
 def test_unknown_precision_is_refused(tiny_overrides):
     with pytest.raises(StqeError, match="precision must be one of auto, fp32, bf16"):
-        SAC("Pendulum-v1", precision="fp16", **tiny_overrides)
+        SAC("Pendulum-v1", **{**tiny_overrides, "precision": "fp16"})
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:

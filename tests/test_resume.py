@@ -35,7 +35,7 @@ BASE = [
     *("--critic-hidden", "32", "32", "--actor-hidden", "32", "32", "--buffer-size", "600"),
     *("--eval-every", "200", "--eval-episodes", "2", "--probe-episodes", "1"),
     *("--log-every", "50", "--checkpoint-every", "200", "--seed", "3", "--calib-window", "400"),
-    *("--no-progress", "--device", "cpu", "--threads", "1", "--no-plots"),
+    *("--no-progress", "--device", "cpu", "--threads", "1", "--no-plots", "--precision", "fp32"),
 ]
 EXTRA = {
     "sac": [],

@@ -40,6 +40,7 @@ TINY: dict[str, Any] = dict(
     plots=False,
     device="cpu",
     threads=1,
+    precision="fp32",
 )
 
 
