@@ -220,6 +220,15 @@ def test_unfinished_runs_are_not_final(built: tuple[Path, dict[str, Any]]) -> No
     assert final["stqe"]["n"] == 3 and final["stqe"]["n_unfinished"] == 2
     assert sorted(s["seed"] for s in final["stqe"]["seeds"]) == [0, 1, 2]
     assert final["sac"]["mean"] == pytest.approx(-140.0)
+    # sac seed s: evaluations at 2000..30 000; −1000 + step/100 + 10s to 20 000, then −150 + 10s
+    per_seed = [
+        np.mean([sac_return(step, s) for step in range(2000, 30_001, 2000)]) for s in range(3)
+    ]
+    over = final["sac"]["mean_over_evals"]
+    assert over["mean"] == pytest.approx(np.mean(per_seed)) and over["n"] == 3
+    assert over["ci_low"] < over["mean"] < over["ci_high"]
+    assert [s["mean_over_evals"] for s in final["sac"]["seeds"]] == pytest.approx(per_seed)
+    assert "mean over evaluations" in md.read_text()
     unf = {u["seed"]: u for u in data["unfinished"]}
     assert set(unf) == {3, 4}
     assert (unf[3]["status"], unf[3]["last_eval_step"], unf[3]["reached"]) == (

@@ -344,20 +344,26 @@ def stage_table(groups: dict[tuple[str, str], list[Run]], width: int) -> dict[st
 
 
 def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]]:
-    """Per group: the last evaluation of each finished run (mean, CI, IQM, per seed)."""
+    """Per group: the last evaluation of each finished run (mean, CI, IQM, per seed), and the
+    mean over all its evaluations (the area under its learning curve per evaluation)."""
     rows = []
     for (algo, env), runs in groups.items():
         done = [r for r in runs if r.finished and r.eval["env_step"].size]
         pairs = [(r.seed, float(r.eval["return_mean"][-1]), r.last_eval_step) for r in done]
+        over = [float(np.mean(r.eval["return_mean"])) for r in done]
         s = stats.summarize([v for _, v, _ in pairs])
         rows.append(
             {
                 "algo": algo,
                 "env": env,
                 **s.to_dict(),
+                "mean_over_evals": stats.summarize(over).to_dict(),
                 "n_runs": len(runs),
                 "n_unfinished": len(runs) - len(done),
-                "seeds": [{"seed": sd, "value": v, "env_step": st} for sd, v, st in pairs],
+                "seeds": [
+                    {"seed": sd, "value": v, "env_step": st, "mean_over_evals": m}
+                    for (sd, v, st), m in zip(pairs, over, strict=True)
+                ],
             }
         )
     return rows
@@ -1040,7 +1046,9 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
     lines += [
         "## Final return (finished runs only)",
         "",
-        f"Last evaluation of each finished run; mean, {p['ci']}, IQM.",
+        f"Last evaluation of each finished run; mean, {p['ci']}, IQM. Mean over evaluations:"
+        " per run the mean of all its evaluations (the area under its learning curve), then the"
+        " same statistics over seeds.",
         "",
     ]
     rows = []
@@ -1054,11 +1062,13 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
                 _num(r["mean"]),
                 _ci(r),
                 _num(r["iqm"]),
+                f"{_num(r['mean_over_evals']['mean'])} {_ci(r['mean_over_evals'])}",
                 per_seed,
             ]
         )
+    header = ["algo", "env", "finished", "mean", "95 % CI", "IQM", "mean over evaluations"]
     lines += [
-        *_md_table(["algo", "env", "finished", "mean", "95 % CI", "IQM", "per seed"], rows),
+        *_md_table([*header, "per seed"], rows),
         "",
     ]
 
