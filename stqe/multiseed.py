@@ -31,6 +31,7 @@ from stqe.agent import Agent, make_adam
 from stqe.errors import StqeError
 from stqe.nn.actor import gaussian_head, tanh_gaussian_sample
 from stqe.nn.ensemble import ensemble_mlp
+from stqe.nn.mixed import affine
 from stqe.replay import Batch, ReplayBuffer
 
 _ADAM_STATE = ("exp_avg", "exp_avg_sq")
@@ -155,9 +156,11 @@ class SeedGroup:
         noise drawn from its own generator (a single run's draw)."""
         h = obs
         layers = list(zip(params[0::2], params[1::2], strict=True))
+        n = len(layers)
         for i, (w, b) in enumerate(layers):  # nn.Linear layout: w (S, out, in), b (S, out)
-            h = torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
-            if i < len(layers) - 1:
+            # fp32 thin layers under bf16, as the single run's actor (nn/mixed.py)
+            h = affine(i, n, lambda x, w=w, b=b: torch.baddbmm(b.unsqueeze(1), x, w.mT), h)
+            if i < n - 1:
                 h = h.relu()
         mu, log_std = gaussian_head(h)
         noise = torch.stack(

@@ -281,6 +281,7 @@ def test_schedule_start() -> None:
 # ------------------------------------------------------------------------- real training
 SMALL: dict[str, Any] = dict(
     seed=0,
+    precision="fp32",  # the by-hand targets below are fp32
     warmup=200,
     batch_size=32,
     critic_hidden=[32, 32],

@@ -12,6 +12,8 @@ import torch
 from stqe import SAC, STQE, StqeError
 from stqe.agent import Agent
 from stqe.experiments.sweep import config_conflicts
+from stqe.nn.actor import TanhGaussianActor, mlp_forward
+from stqe.nn.ensemble import EnsembleMLP
 from stqe.presets import make_config
 from stqe.replay import Batch
 from stqe.runtime import cpu_has_amx, resolve_precision
@@ -158,3 +160,35 @@ def test_a_sweep_asking_for_auto_continues_a_run_in_either_precision():
     old = make_config("sac", "Pendulum-v1", precision="fp32").to_dict()
     new = make_config("sac", "Pendulum-v1", precision="bf16").to_dict()
     assert config_conflicts(old, new) == ["precision='bf16' (the run has precision='fp32')"]
+
+
+# ------------------------------------------------------- bf16 with fp32 thin layers (nn/mixed.py)
+def test_bf16_critic_runs_its_first_and_last_layer_in_fp32():
+    torch.manual_seed(0)
+    net = EnsembleMLP(4, 3, [32, 32], 1)
+    x = torch.randn(16, 3)
+    (w0, b0), (w1, b1), (w2, b2) = [(m.weight, m.bias) for m in net.layers]
+    h = torch.baddbmm(b0, x.expand(4, 16, 3), w0).relu()  # fp32
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        h = torch.baddbmm(b1, h, w1).relu()  # the square layer in bf16
+        assert h.dtype == torch.bfloat16
+        got = net(x)
+    want = torch.baddbmm(b2, h.float(), w2)  # fp32
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # the values are not bf16-rounded: an all-bf16 output would be representable in bf16
+    assert not torch.equal(got, got.bfloat16().float())
+
+
+def test_bf16_actor_runs_its_first_and_last_layer_in_fp32():
+    torch.manual_seed(0)
+    actor = TanhGaussianActor(3, 2, [32, 32])
+    lin = [m for m in actor.net if isinstance(m, torch.nn.Linear)]
+    obs = torch.randn(16, 3)
+    h = lin[0](obs).relu()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        h = lin[1](h).relu()
+        got = mlp_forward(actor.net, obs)
+    torch.testing.assert_close(got, lin[2](h.float()), rtol=0, atol=0)
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(mlp_forward(actor.net, obs), actor.net(obs))  # no autocast: as is

@@ -8,6 +8,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from stqe.nn.mixed import affine
+
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # §0.3: the clamp of REDQ, TQC, ACC and RL-X
 _EPS = 1e-6  # §0.3: ε inside log(1 − tanh²(u) + ε)
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -39,6 +41,22 @@ def mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def mlp_forward(net: nn.Sequential, x: Tensor) -> Tensor:
+    """``net(x)`` for an :func:`mlp`; under bf16 autocast its first and last Linear layers run
+    in fp32 (nn/mixed.py)."""
+    if not torch.is_autocast_enabled(x.device.type):
+        return net(x)
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    i, n = 0, len(linears)
+    for m in net:
+        if isinstance(m, nn.Linear):
+            x = affine(i, n, m, x)
+            i += 1
+        else:
+            x = m(x)
+    return x
+
+
 class TanhGaussianActor(nn.Module):
     """π(a|s): a = tanh(u), u ~ N(μ(s), σ(s)²), log-density of the normalized action.
 
@@ -52,7 +70,7 @@ class TanhGaussianActor(nn.Module):
         self.net = mlp([obs_dim, *hidden, 2 * act_dim])
 
     def _dist(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        return gaussian_head(self.net(obs))
+        return gaussian_head(mlp_forward(self.net, obs))
 
     def sample(
         self, obs: Tensor, generator: torch.Generator | None = None

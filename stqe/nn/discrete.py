@@ -12,7 +12,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-from stqe.nn.actor import mlp
+from stqe.nn.actor import mlp, mlp_forward
 from stqe.nn.ensemble import EnsembleCritic
 
 
@@ -26,7 +26,7 @@ class CategoricalActor(nn.Module):
 
     def probs(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """(π(·|s), log π(·|s)), each (B, n), in fp32 even under bf16 autocast."""
-        logp = torch.log_softmax(self.net(obs).float(), dim=-1)
+        logp = torch.log_softmax(mlp_forward(self.net, obs).float(), dim=-1)
         return logp.exp(), logp
 
     def sample(

@@ -13,6 +13,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from stqe.nn.mixed import affine
+
 
 class EnsembleLinear(nn.Module):
     """E independent affine maps ``x_e @ W_e + b_e`` computed with one ``baddbmm``.
@@ -45,12 +47,14 @@ def ensemble_mlp(x: Tensor, layers: list[tuple[Tensor, Tensor]]) -> Tensor:
     """E ReLU MLPs over given weights: (B, in) shared, or (E, B, in) per member -> (E, B, out).
 
     ``layers`` = [(W (E, in, out), b (E, 1, out)), …]; the one implementation of the critic's
-    arithmetic (EnsembleMLP and the seed group of stqe/multiseed.py both call it)."""
+    arithmetic (EnsembleMLP and the seed group of stqe/multiseed.py both call it). Under bf16
+    autocast the first and last layers run in fp32 (nn/mixed.py)."""
+    n = len(layers)
     for i, (w, b) in enumerate(layers):
         if x.dim() == 2:
             x = x.expand(w.shape[0], *x.shape)  # stride-0 view, no copy
-        x = torch.baddbmm(b, x, w)
-        if i < len(layers) - 1:
+        x = affine(i, n, lambda h, w=w, b=b: torch.baddbmm(b, h, w), x)
+        if i < n - 1:
             x = x.relu_()  # in place: baddbmm's backward does not need its output
     return x
 
