@@ -89,10 +89,10 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     """The precision a run uses: ``auto`` is bf16 on a CPU with AMX, else fp32.
 
     Measured (benchmarks/precision_isa.py, STQE env step on one machine with oneDNN capped):
-    bf16 is 1.6× faster than fp32 with AMX, 0.74× with AVX512-BF16 only, 0.36× with AVX-512
-    only, and a bf16 batched matmul is ~100× slower than fp32 on AVX2, where torch runs it in
-    its own fallback kernel. On CUDA ``auto`` is fp32: bf16 speed there is not measured yet
-    (``--precision bf16`` uses the tensor cores of sm80+ GPUs)."""
+    bf16 is 1.4–1.6× faster than fp32 with AMX, 0.66–0.74× with AVX512-BF16 only, 0.31–0.36×
+    with AVX-512 only, and a bf16 batched matmul is ~100× slower than fp32 on AVX2, where torch
+    runs it in its own fallback kernel. On CUDA ``auto`` is fp32: bf16 speed there is not
+    measured yet (``--precision bf16`` uses the tensor cores of sm80+ GPUs)."""
     if precision != "auto":
         return precision
     return "bf16" if device.type == "cpu" and cpu_has_amx() else "fp32"
