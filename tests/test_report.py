@@ -244,6 +244,20 @@ def test_unfinished_runs_are_not_final(built: tuple[Path, dict[str, Any]]) -> No
     assert "no status.json" in text
 
 
+def test_calibration_at_the_end(built: tuple[Path, dict[str, Any]]) -> None:
+    md, data = built
+    cal = {r["algo"]: r for r in data["calibration"]}
+    assert set(cal) == {"stqe"}  # sac has no calibration rows
+    # finished stqe seeds 0-2: last row at 20 000 → κ = 5 + 1 + 0.05·seed, b̃ = 1 − 2 = −1
+    c = cal["stqe"]
+    assert c["n"] == 3 and [s["env_step"] for s in c["seeds"]] == [20_000] * 3
+    assert [s["kappa"] for s in c["seeds"]] == pytest.approx([6.0, 6.05, 6.1])
+    assert c["kappa"]["mean"] == pytest.approx(6.05)
+    assert c["bias_normalized"]["mean"] == pytest.approx(-1.0)
+    assert [s["drop"] for s in c["seeds"]] == [6, 6, 6]
+    assert "## Calibration at the end" in md.read_text()
+
+
 def test_steps_to_threshold(sweep: Path) -> None:
     groups = report.group_runs([report.load_run(p) for p in report.find_runs([sweep])])
     rows = {r["algo"]: r for r in report.threshold_table(groups, -450.0)}

@@ -369,6 +369,37 @@ def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]
     return rows
 
 
+def calibration_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]]:
+    """Per group with calibration rows: the last calibration of each finished run (κ after
+    the update, its integer K and b̃), with mean, CI and IQM over seeds (Fig. 11's end)."""
+    rows = []
+    for (algo, env), runs in groups.items():
+        done = [r for r in runs if r.finished and r.calib and r.calib["env_step"].size]
+        if not done:
+            continue
+        last = {c: [float(r.calib[c][-1]) for r in done] for c in CALIB_REQUIRED}
+        rows.append(
+            {
+                "algo": algo,
+                "env": env,
+                "n": len(done),
+                "kappa": stats.summarize(last["knob_after"]).to_dict(),
+                "bias_normalized": stats.summarize(last["bias_normalized"]).to_dict(),
+                "seeds": [
+                    {
+                        "seed": r.seed,
+                        "env_step": int(last["env_step"][i]),
+                        "kappa": last["knob_after"][i],
+                        "drop": int(last["drop"][i]),
+                        "bias_normalized": last["bias_normalized"][i],
+                    }
+                    for i, r in enumerate(done)
+                ],
+            }
+        )
+    return rows
+
+
 def unfinished_runs(runs: Sequence[Run]) -> list[dict[str, Any]]:
     """Runs that are not finished: their status and the last step they reached."""
     out = []
@@ -764,10 +795,13 @@ def _num(x: Any, digits: int = 1) -> str:
     return "—" if x is None or not math.isfinite(float(x)) else f"{float(x):.{digits}f}"
 
 
-def _ci(s: dict[str, Any]) -> str:
+def _ci(s: dict[str, Any], fmt: str | None = None) -> str:
+    """``[low, high]`` of a summary (``fmt``: a format spec such as "+.3f"; default _num)."""
     if s["n"] < 2 or not math.isfinite(s["ci_low"]):
         return "(n<2)"
-    return f"[{_num(s['ci_low'])}, {_num(s['ci_high'])}]"
+    if fmt is None:
+        return f"[{_num(s['ci_low'])}, {_num(s['ci_high'])}]"
+    return f"[{s['ci_low']:{fmt}}, {s['ci_high']:{fmt}}]"
 
 
 def _cell_short(s: dict[str, Any]) -> str:
@@ -946,6 +980,7 @@ def build_report(
         ],
         "table1": {"stage_width": stage, "rule": _binning_rule(stage), "envs": table},
         "final_return": final_table(groups),
+        "calibration": calibration_table(groups),
         "unfinished": unfinished_runs([r for rs in groups.values() for r in rs]),
         "steps_to_threshold": {
             "threshold": env_thresholds(_envs(groups), threshold),
@@ -1071,6 +1106,32 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         *_md_table([*header, "per seed"], rows),
         "",
     ]
+    if data.get("calibration"):
+        lines += [
+            "## Calibration at the end (finished runs)",
+            "",
+            f"The last calibration of each finished run: κ after its update, K = the integer drop"
+            f" count, b̃ = (Q̄ − R̄)/ν (> 0: overestimation); mean [{p['ci']}].",
+            "",
+        ]
+        rows = []
+        for r in data["calibration"]:
+            k, b = r["kappa"], r["bias_normalized"]
+            per_seed = ", ".join(
+                f"s{s['seed']}: κ {s['kappa']:.2f}, K {s['drop']}, b̃ {s['bias_normalized']:+.3f}"
+                for s in r["seeds"]
+            )
+            rows.append(
+                [
+                    r["algo"],
+                    r["env"],
+                    str(r["n"]),
+                    f"{k['mean']:.2f} {_ci(k, '.2f')}",
+                    f"{b['mean']:+.3f} {_ci(b, '+.3f')}",
+                    per_seed,
+                ]
+            )
+        lines += [*_md_table(["algo", "env", "runs", "κ", "b̃", "per seed"], rows), ""]
 
     st = data["steps_to_threshold"]
     lines += [
