@@ -90,7 +90,7 @@ def resolve_precision(precision: str, device: torch.device) -> str:
 
     Measured (benchmarks/precision_isa.py, STQE env step on one machine with oneDNN capped):
     bf16 is 1.4–1.6× faster than fp32 with AMX, 0.66–0.74× with AVX512-BF16 only, 0.31–0.36×
-    with AVX-512 only, and a bf16 batched matmul is ~100× slower than fp32 on AVX2, where torch
+    with AVX-512 only, and a bf16 batched matmul is 100–140× slower than fp32 on AVX2, where torch
     runs it in its own fallback kernel. On CUDA ``auto`` is fp32: bf16 speed there is not
     measured yet (``--precision bf16`` uses the tensor cores of sm80+ GPUs)."""
     if precision != "auto":
