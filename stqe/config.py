@@ -126,10 +126,11 @@ class OptimConfig:
     buffer_size: int = _f(1_000_000, "replay capacity in transitions")
     precision: str = _f(
         "fp32",
-        "matmuls of the updates: bf16 runs the critic and actor passes under bfloat16 autocast "
-        "(CPU AMX, CUDA) with fp32 master weights and Adam state; targets, the sort-and-drop and "
-        "the losses stay fp32; auto is bf16 on a CPU with AMX (the only CPUs where it measured "
-        "faster), else fp32; a run records the precision it used",
+        "matmuls of the updates: bf16 runs the hidden layers of the critic and actor passes "
+        "under bfloat16 autocast (CPU AMX, CUDA) with fp32 master weights and Adam state; the "
+        "first and last layers, targets, the sort-and-drop and the losses stay fp32; auto is "
+        "bf16 on a CPU with AMX (the only CPUs where it measured faster), else fp32; a run "
+        "records the precision it used (docs/speed.md)",
         ("auto", "fp32", "bf16"),
     )
     compile: bool = _f(
