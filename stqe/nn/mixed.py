@@ -10,6 +10,8 @@ the members whose noise is negative: measured on ten trained fp32 checkpoints, t
 all-bf16 pass came out 0.10–0.23 lower than fp32 from the same weights while the all-member mean
 was unbiased (benchmarks/results/bf16_target_bias_all_layers.md). So these two layers run in
 fp32 (autocast off, fp32 input); the square hidden layers, almost all of the FLOPs, stay bf16.
+That cut the bias to a third (benchmarks/results/bf16_target_bias.md) but did not remove the
+lower κ that bf16 STQE runs end with (docs/speed.md, "bf16 precision").
 """
 
 from __future__ import annotations
