@@ -21,15 +21,12 @@ picks the members whose noise is negative, so the rule's target comes out lower.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
 import subprocess
-import sys
 from pathlib import Path
 
 import torch
+from results_files import header, write_results  # benchmarks/, next to this file
 
 from stqe.runtime import configure_cpu
 from stqe.trainer import Trainer
@@ -102,17 +99,7 @@ def main() -> None:
             f" (sem {r['rule_diff']['sem']:.4f}), |member| {r['abs_member_diff']:.3f}",
             flush=True,
         )
-    doc = {
-        "command": "python benchmarks/bf16_target_bias.py " + " ".join(sys.argv[1:]),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
-        "torch": torch.__version__,
-        "commit": commit(),
-        "rows": rows,
-    }
-    out = HERE / "results"
-    tmp = out / f"{a.name}.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.replace(out / f"{a.name}.json")
+    doc = {**header("bf16_target_bias.py"), "commit": commit(), "rows": rows}
     lines = [
         "# TD target of trained ensembles: bf16 − fp32 from the same weights",
         "",
@@ -132,9 +119,7 @@ def main() -> None:
             f"{pm['mean']:+.4f} ({pm['sem']:.4f}) | {rd['mean']:+.4f} ({rd['sem']:.4f}) | "
             f"{r['abs_member_diff']:.3f} |"
         )
-    tmp = out / f"{a.name}.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(out / f"{a.name}.md")
+    write_results(a.name, doc, lines)
 
 
 if __name__ == "__main__":

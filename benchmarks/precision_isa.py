@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -154,19 +153,13 @@ def main() -> None:
             f"(bf16 {r['bf16_speedup']}x); kernel {r['bf16_bmm_kernel']}",
             flush=True,
         )
-    import torch
+    from results_files import header, write_results  # benchmarks/, next to this file
 
     doc = {
-        "command": "python benchmarks/precision_isa.py " + " ".join(sys.argv[1:]),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
-        "torch": torch.__version__,
+        **header("precision_isa.py"),
         "what": "STQE preset (N=10, G=5) env steps on Pendulum-v1 after warm-up, median ms",
         "caps": rows,
     }
-    out_dir = HERE / "results"
-    tmp = out_dir / "precision_isa.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.replace(out_dir / "precision_isa.json")
     lines = [
         "# bf16 vs fp32 under capped CPU ISAs (STQE preset env step)",
         "",
@@ -188,9 +181,7 @@ def main() -> None:
             f"| {cap} | {r['bmm_ms']['fp32']} | {r['bmm_ms']['bf16']} | {m['fp32']} | "
             f"{m['bf16']} | {r['bf16_speedup']}× | `{r['bf16_bmm_kernel']}` |"
         )
-    tmp = out_dir / "precision_isa.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(out_dir / "precision_isa.md")
+    write_results("precision_isa", doc, lines)
 
 
 if __name__ == "__main__":
