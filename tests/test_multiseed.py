@@ -223,3 +223,21 @@ def test_group_resumed_from_uneven_checkpoints_writes_the_single_runs_logs(tmp_p
         ref = tmp_path / "single" / f"sac_Pendulum-v1_s{s}"
         for name in ("eval.csv", "train.csv"):
             assert _logs(g, name) == _logs(ref, name), (s, name)
+
+
+def test_group_bf16_update_matches_each_seeds_single_bf16_update(tiny_config):
+    """bf16 (fp32 thin layers, nn/mixed.py) follows the same path in a group as alone."""
+    singles, members = _pairs(tiny_config, "stqe", [0, 1], precision="bf16")
+    group = SeedGroup(members)
+    replays = [_replay(s) for s in range(2)]
+    for _ in range(2):
+        single_metrics = [a.update(r) for a, r in zip(singles, replays, strict=True)]
+        group_metrics = group.update(replays)
+        for s, (m1, m2) in enumerate(zip(single_metrics, group_metrics, strict=True)):
+            for k in m1:
+                torch.testing.assert_close(m2[k], m1[k], rtol=1e-3, atol=1e-3, msg=f"{s} {k}")
+    for a, b in zip(singles, members, strict=True):
+        for p, q in zip(a.actor.parameters(), b.actor.parameters(), strict=True):
+            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-4)
+        for p, q in zip(a.critic.parameters(), b.critic.parameters(), strict=True):
+            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-4)
