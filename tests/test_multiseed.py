@@ -56,6 +56,16 @@ def _close(x, y, what: str) -> None:
     torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5, msg=lambda m: f"{what}: {m}")
 
 
+def _update_both(singles, group, replays, rounds: int, close=_close) -> None:
+    """``rounds`` updates of the single agents and of the group; every metric must agree."""
+    for _ in range(rounds):
+        single_metrics = [a.update(r) for a, r in zip(singles, replays, strict=True)]
+        group_metrics = group.update(replays)
+        for s, (m1, m2) in enumerate(zip(single_metrics, group_metrics, strict=True)):
+            for k in m1:
+                close(m2[k], m1[k], f"seed {s} {k}")
+
+
 @pytest.mark.parametrize("algo", ["sac", "redq", "stqe", "tqc"])
 def test_group_update_equals_each_seeds_single_update(tiny_config, algo):
     extra = {"outputs": 5, "drop": 2} if algo == "tqc" else {}
@@ -65,12 +75,7 @@ def test_group_update_equals_each_seeds_single_update(tiny_config, algo):
             a._set_drop(d)
     group = SeedGroup(members)
     replays = [_replay(s) for s in range(3)]
-    for _ in range(3):
-        single_metrics = [a.update(r) for a, r in zip(singles, replays, strict=True)]
-        group_metrics = group.update(replays)
-        for s, (m1, m2) in enumerate(zip(single_metrics, group_metrics, strict=True)):
-            for k in m1:
-                _close(m2[k], m1[k], f"seed {s} {k}")
+    _update_both(singles, group, replays, 3)
     for s, (a, b) in enumerate(zip(singles, members, strict=True)):
         assert a.grad_steps == b.grad_steps == 6
         # the same number and order of draws from each seed's own generator
@@ -230,12 +235,11 @@ def test_group_bf16_update_matches_each_seeds_single_bf16_update(tiny_config):
     singles, members = _pairs(tiny_config, "stqe", [0, 1], precision="bf16")
     group = SeedGroup(members)
     replays = [_replay(s) for s in range(2)]
-    for _ in range(2):
-        single_metrics = [a.update(r) for a, r in zip(singles, replays, strict=True)]
-        group_metrics = group.update(replays)
-        for s, (m1, m2) in enumerate(zip(single_metrics, group_metrics, strict=True)):
-            for k in m1:
-                torch.testing.assert_close(m2[k], m1[k], rtol=1e-3, atol=1e-3, msg=f"{s} {k}")
+
+    def close(x, y, what: str) -> None:
+        torch.testing.assert_close(x, y, rtol=1e-3, atol=1e-3, msg=lambda m: f"{what}: {m}")
+
+    _update_both(singles, group, replays, 2, close)
     for a, b in zip(singles, members, strict=True):
         for p, q in zip(a.actor.parameters(), b.actor.parameters(), strict=True):
             torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-4)
