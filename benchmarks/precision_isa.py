@@ -74,11 +74,9 @@ def bmm_ms(dtype: object, reps: int = 10) -> float:
 def child(a: argparse.Namespace) -> dict:
     """Timings under the cap this process was started with."""
     import torch
-    from speed import gemm_gflops, interleaved_ms  # benchmarks/speed.py, next to this file
+    from speed import gemm_gflops, interleaved_ms, timing_trainer  # benchmarks/speed.py
 
-    from stqe.presets import make_config
     from stqe.runtime import configure_cpu
-    from stqe.trainer import Trainer
 
     configure_cpu(a.threads)
     bmm = {"fp32": bmm_ms(torch.float32), "bf16": bmm_ms(torch.bfloat16)}
@@ -90,18 +88,8 @@ def child(a: argparse.Namespace) -> dict:
         return base | {"ms_median": None, "bf16_speedup": round(bmm["fp32"] / bmm["bf16"], 3)}
     trainers = {}
     for precision in ("fp32", "bf16"):
-        cfg = make_config(
-            "stqe",
-            "Pendulum-v1",
-            device="cpu",
-            threads=a.threads,
-            precision=precision,
-            eval_every=10**9,
-            checkpoint_every=10**9,
-            plots=False,
-        )
-        t = Trainer(cfg, tensorboard=False)
-        t.run_until(cfg.run.warmup + 5)
+        t = timing_trainer("stqe", a.threads, precision=precision)
+        t.run_until(t.cfg.run.warmup + 5)
         trainers[precision] = t
     times = interleaved_ms({k: t.step for k, t in trainers.items()}, a.reps, a.iters)
     for t in trainers.values():

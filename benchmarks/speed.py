@@ -166,6 +166,22 @@ def env_step_flops(utd: int, target_members: int) -> float:
     return utd * update_flops(target_members) + 3 * actor + E * 2 * fwd
 
 
+def timing_trainer(algo: str, threads: int, **overrides: object) -> Trainer:
+    """A Pendulum-v1 trainer on CPU for timing env steps: no evaluation, checkpoint, plots or
+    TensorBoard inside the timed window."""
+    cfg = make_config(
+        algo,
+        "Pendulum-v1",
+        device="cpu",
+        threads=threads,
+        eval_every=10**9,
+        checkpoint_every=10**9,
+        plots=False,
+        **overrides,
+    )
+    return Trainer(cfg, tensorboard=False)
+
+
 #: env-step variants: name -> config overrides (None: the per-member loop baseline)
 ENV_VARIANTS: dict[str, dict | None] = {
     "loop (REDQ structure)": None,
@@ -183,18 +199,8 @@ def env_steps(a: argparse.Namespace, peak: float, peak16: float) -> dict[str, di
         trainers: dict[str, Trainer] = {}
         compile_s: dict[str, float] = {}
         for name, extra in ENV_VARIANTS.items():
-            cfg = make_config(
-                algo,
-                "Pendulum-v1",
-                device="cpu",
-                threads=a.threads,
-                utd=utd,
-                eval_every=10**9,
-                checkpoint_every=10**9,
-                plots=False,
-                **(extra or {}),
-            )
-            t = Trainer(cfg, tensorboard=False)
+            t = timing_trainer(algo, a.threads, utd=utd, **(extra or {}))
+            cfg = t.cfg
             if extra is None:  # same trainer, the update of a list of modules
                 loop = LoopEnsemble(t.agent)
                 drop = t.agent.drop
