@@ -302,6 +302,50 @@ def test_fig9_zoom_keeps_pendulums_minus_300_and_follows_other_thresholds() -> N
     assert report.zoom_bottom(0.0) == -50.0
 
 
+def test_fig11_mean_covers_the_steps_the_seeds_reached() -> None:
+    """Fig. 11's bold line: at each step, the mean of the seeds whose calibrations reach it. An
+    unfinished seed neither cuts the line short nor carries its last value forward."""
+    from stqe.experiments.figures import _mean_over_reached
+
+    done = (np.array([10.0, 20.0, 30.0, 40.0]), np.array([1.0, 2.0, 3.0, 4.0]))
+    cut = (np.array([15.0, 25.0]), np.array([10.0, 20.0]))  # starts later, stops at 25
+    grid, mean = _mean_over_reached([done, cut])
+    np.testing.assert_array_equal(grid, [10, 15, 20, 25, 30, 40])
+    # 10: only `done` has begun; 15-25: both (step values); 30, 40: `cut` has stopped
+    np.testing.assert_allclose(mean, [1.0, 5.5, 6.0, 11.0, 3.0, 4.0])
+
+
+def test_commit_mark_ignores_the_reports_own_data(tmp_path: Path) -> None:
+    """The protocol's commit is marked dirty for changed code, not for the run directories a
+    running sweep is still writing (the report's inputs) or its own output."""
+    repo = tmp_path / "repo"
+    (repo / "runs").mkdir(parents=True)
+    (repo / "code.py").write_text("x = 1\n")
+    (repo / "runs" / "eval.csv").write_text("env_step\n")
+
+    def git(*args: str) -> None:
+        subprocess.run(
+            ["git", "-c", "user.name=t", "-c", "user.email=t@t", *args],
+            cwd=repo,
+            check=True,
+            capture_output=True,
+        )
+
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-qm", "c")
+    clean = report.git_commit(cwd=repo)
+    assert len(clean) == 40 and "uncommitted" not in clean
+    (repo / "runs" / "eval.csv").write_text("env_step\n2000\n")
+    assert report.git_commit(cwd=repo, ignore=[repo / "runs"]) == clean
+    assert report.git_commit(cwd=repo).endswith("(with uncommitted changes)")
+    (repo / "code.py").write_text("x = 2\n")
+    assert report.git_commit(cwd=repo, ignore=[repo / "runs"]).endswith(
+        "(with uncommitted changes)"
+    )
+    assert report.git_commit(cwd=tmp_path / "nowhere") == "unknown"
+
+
 def test_threshold_flags_parse_and_refuse_mixtures() -> None:
     assert report.parse_thresholds(None) is None
     assert report.parse_thresholds(["-180"]) == -180.0

@@ -194,9 +194,25 @@ def fig_stage_table(table: dict[str, Any], width: int, path: Path) -> Path:
 
 
 def _step_values(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """Value of the step function (x, y) at ``grid`` (the last value at or before each point)."""
+    """Value of the step function (x, y) at ``grid``: the last value at or before each point,
+    NaN before x's first point and after its last (a run says nothing past where it stopped)."""
     idx = np.searchsorted(x, grid, side="right") - 1
-    return np.where(idx >= 0, y[np.clip(idx, 0, None)], np.nan)
+    inside = (idx >= 0) & (grid <= (x[-1] if x.size else -np.inf))
+    return np.where(inside, y[np.clip(idx, 0, None)] if x.size else np.nan, np.nan)
+
+
+def _mean_over_reached(
+    x_y: Sequence[tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """(grid, mean): at every step any series has, the mean over the series that cover it (as
+    Fig. 8's mean is over the seeds that have each evaluation)."""
+    grid = np.array(sorted({float(s) for x, _ in x_y for s in x}))
+    if not grid.size:
+        return grid, grid
+    vals = np.array([_step_values(x, y, grid) for x, y in x_y])
+    n = np.isfinite(vals).sum(axis=0)
+    mean = np.where(n > 0, np.nansum(vals, axis=0) / np.maximum(n, 1), np.nan)
+    return grid, mean
 
 
 def fig_calibration(runs: Sequence[Run], cmap: dict[str, str], path: Path) -> Path | None:
@@ -216,26 +232,20 @@ def fig_calibration(runs: Sequence[Run], cmap: dict[str, str], path: Path) -> Pa
     for (algo, env), rs in groups.items():
         colour = cmap[algo]
         label = f"{algo} ({env})" if many_envs else algo
-        start = max(float(r.calib["env_step"][0]) for r in rs)
-        end = min(float(r.calib["env_step"][-1]) for r in rs)
-        grid = np.array(
-            sorted({float(s) for r in rs for s in r.calib["env_step"] if start <= s <= end})
-        )
         for ax, (col, _) in zip(axes, panels, strict=True):
             draw = ax.step if col == "drop" else ax.plot
             kw = {"where": "post"} if col == "drop" else {}
             for r in rs:
                 draw(r.calib["env_step"], r.calib[col], color=colour, lw=0.7, alpha=0.45, **kw)
+            grid, mean = _mean_over_reached([(r.calib["env_step"], r.calib[col]) for r in rs])
             if grid.size:
-                mean = np.nanmean(
-                    [_step_values(r.calib["env_step"], r.calib[col], grid) for r in rs], axis=0
-                )
                 draw(
                     grid,
                     mean,
                     color=colour,
                     lw=2.2,
-                    label=f"{label}: mean of {len(rs)} seed(s) (thin: each seed)",
+                    label=f"{_group_legend_label(label, rs)}: mean over the seeds that reached "
+                    "each step (thin: each seed)",
                     **kw,
                 )
     for ax, (_, ylabel) in zip(axes, panels, strict=True):

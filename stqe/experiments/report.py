@@ -364,11 +364,22 @@ def _version(dist: str) -> str:
         return "unknown"
 
 
-def git_commit(cwd: str | os.PathLike[str] | None = None) -> str:
-    """``git rev-parse HEAD`` of the working directory (+ a dirty mark), else "unknown"."""
+def git_commit(
+    cwd: str | os.PathLike[str] | None = None,
+    ignore: Sequence[str | os.PathLike[str]] = (),
+) -> str:
+    """``git rev-parse HEAD`` of the working directory (+ a dirty mark), else "unknown".
+
+    The mark means tracked files differ from that commit, leaving out changes under ``ignore``
+    (the report's own run directories and output, which a running sweep or an earlier report
+    rewrites: they are the data, not the code that made the report)."""
     try:
         head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, timeout=20
+            ["git", "rev-parse", "HEAD", "--show-toplevel"],
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            timeout=20,
         )
         if head.returncode != 0:
             return "unknown"
@@ -381,8 +392,18 @@ def git_commit(cwd: str | os.PathLike[str] | None = None) -> str:
         )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-    mark = " (with uncommitted changes)" if dirty.returncode == 0 and dirty.stdout.strip() else ""
-    return head.stdout.strip() + mark
+    commit, top = head.stdout.split("\n")[:2]
+    skip = [Path(p).resolve() for p in ignore]
+    changed = [
+        Path(top, part.strip().strip('"')).resolve()
+        for line in dirty.stdout.splitlines()
+        if line.strip()
+        for part in line[3:].split(" -> ")
+    ]
+    is_dirty = dirty.returncode == 0 and any(
+        not any(c == d or d in c.parents for d in skip) for c in changed
+    )
+    return commit.strip() + (" (with uncommitted changes)" if is_dirty else "")
 
 
 def _binning_rule(width: int) -> str:
@@ -395,7 +416,11 @@ def _binning_rule(width: int) -> str:
 
 
 def protocol(
-    groups: dict[tuple[str, str], list[Run]], width: int, threshold: Thresholds, command: str
+    groups: dict[tuple[str, str], list[Run]],
+    width: int,
+    threshold: Thresholds,
+    command: str,
+    data_dirs: Sequence[str | os.PathLike[str]] = (),
 ) -> dict[str, Any]:
     """What the report's numbers rest on."""
     episodes = sorted({str(r.eval_episodes) for rs in groups.values() for r in rs})
@@ -411,7 +436,7 @@ def protocol(
         "ci": stats.CI_DESCRIPTION,
         "iqm": "interquartile mean over seeds: scipy.stats.trim_mean(x, 0.25)",
         "threshold": env_thresholds(_envs(groups), threshold),
-        "commit": git_commit(),
+        "commit": git_commit(ignore=data_dirs),
         "versions": {d: _version(d) for d in ("stqe", "torch", "numpy", "scipy", "matplotlib")},
         "command": command,
     }
@@ -448,9 +473,11 @@ def build_report(
     stage: int = 10_000,
     command: str | None = None,
     pairs: Sequence[tuple[str, str]] = (),
+    out: str | os.PathLike[str] | None = None,
 ) -> tuple[list[Run], dict[str, Any]]:
     """Read the runs and compute every table (no files written); ``pairs``: (A, B) groups for
-    the paired-differences table (``--pair A:B``, stqe/experiments/pairs.py)."""
+    the paired-differences table (``--pair A:B``, stqe/experiments/pairs.py); ``out``: the
+    output directory, whose changes (like those under ``paths``) do not mark the commit dirty."""
     if stage <= 0:
         raise StqeError(f"--stage must be a positive number of env steps, got {stage}")
     runs = [load_run(p) for p in find_runs(paths)]
@@ -463,7 +490,9 @@ def build_report(
     table = stage_table(groups, stage)
     paired = paired_table(table, pairs)
     data: dict[str, Any] = {
-        "protocol": protocol(groups, stage, threshold, command),
+        "protocol": protocol(
+            groups, stage, threshold, command, [*paths, *([out] if out is not None else [])]
+        ),
         "runs": [
             {
                 "path": str(r.path),
@@ -509,7 +538,9 @@ def write_report(
         raise StqeError(
             f"--out '{out_dir}' is an existing file; pass a directory (created if missing)"
         )
-    runs, data = build_report(paths, threshold=threshold, stage=stage, command=command, pairs=pairs)
+    runs, data = build_report(
+        paths, threshold=threshold, stage=stage, command=command, pairs=pairs, out=out_dir
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     groups = group_runs(runs)
     cmap = colour_map(a for a, _ in groups)
