@@ -316,12 +316,18 @@ def test_fig11_mean_covers_the_steps_the_seeds_reached() -> None:
 
 
 def test_commit_mark_ignores_the_reports_own_data(tmp_path: Path) -> None:
-    """The protocol's commit is marked dirty for changed code, not for the run directories a
-    running sweep is still writing (the report's inputs) or its own output."""
+    """The protocol's commit is marked dirty for changed code, not for changed logs of a run
+    directory (one with status.json) that a running sweep is still writing, nor for a report's
+    own files (a directory with report.json)."""
     repo = tmp_path / "repo"
-    (repo / "runs").mkdir(parents=True)
+    run = repo / "runs" / "sac" / "Pendulum-v1" / "s0"
+    (run / "plots").mkdir(parents=True)
+    (repo / "results").mkdir()
     (repo / "code.py").write_text("x = 1\n")
-    (repo / "runs" / "eval.csv").write_text("env_step\n")
+    (run / "status.json").write_text("{}")
+    (run / "plots" / "curve.png").write_text("a")
+    (repo / "results" / "report.json").write_text("{}")
+    (repo / "results" / "fig8.png").write_text("a")
 
     def git(*args: str) -> None:
         subprocess.run(
@@ -336,13 +342,12 @@ def test_commit_mark_ignores_the_reports_own_data(tmp_path: Path) -> None:
     git("commit", "-qm", "c")
     clean = report.git_commit(cwd=repo)
     assert len(clean) == 40 and "uncommitted" not in clean
-    (repo / "runs" / "eval.csv").write_text("env_step\n2000\n")
-    assert report.git_commit(cwd=repo, ignore=[repo / "runs"]) == clean
-    assert report.git_commit(cwd=repo).endswith("(with uncommitted changes)")
+    for data in (run / "status.json", run / "plots" / "curve.png", repo / "results" / "fig8.png"):
+        data.write_text("changed")
+    assert report.git_commit(cwd=repo) == clean
+    assert report.git_commit(cwd=repo / "results") == clean  # from a subdirectory too
     (repo / "code.py").write_text("x = 2\n")
-    assert report.git_commit(cwd=repo, ignore=[repo / "runs"]).endswith(
-        "(with uncommitted changes)"
-    )
+    assert report.git_commit(cwd=repo).endswith("(with uncommitted changes)")
     assert report.git_commit(cwd=tmp_path / "nowhere") == "unknown"
 
 

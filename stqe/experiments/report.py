@@ -364,15 +364,26 @@ def _version(dist: str) -> str:
         return "unknown"
 
 
-def git_commit(
-    cwd: str | os.PathLike[str] | None = None,
-    ignore: Sequence[str | os.PathLike[str]] = (),
-) -> str:
+DATA_MARKERS = ("status.json", "sweep.json", "report.json")  # a run, a sweep, a report
+
+
+def _is_data(path: Path, top: Path) -> bool:
+    """Whether ``path`` lies in a run, sweep or report directory below ``top`` (a directory
+    holding one of DATA_MARKERS): logs and reports, not code."""
+    return any(
+        (d / m).is_file()
+        for d in path.parents
+        if d != top and top in d.parents
+        for m in DATA_MARKERS
+    )
+
+
+def git_commit(cwd: str | os.PathLike[str] | None = None) -> str:
     """``git rev-parse HEAD`` of the working directory (+ a dirty mark), else "unknown".
 
-    The mark means tracked files differ from that commit, leaving out changes under ``ignore``
-    (the report's own run directories and output, which a running sweep or an earlier report
-    rewrites: they are the data, not the code that made the report)."""
+    The mark means tracked files differ from that commit, leaving out files in run, sweep and
+    report directories (``_is_data``): a running sweep rewrites its runs' logs and a report its
+    own files, and those are data, not the code that made the report."""
     try:
         head = subprocess.run(
             ["git", "rev-parse", "HEAD", "--show-toplevel"],
@@ -392,17 +403,15 @@ def git_commit(
         )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-    commit, top = head.stdout.split("\n")[:2]
-    skip = [Path(p).resolve() for p in ignore]
+    commit, top_dir = head.stdout.split("\n")[:2]
+    top = Path(top_dir).resolve()
     changed = [
-        Path(top, part.strip().strip('"')).resolve()
+        top / part.strip().strip('"')
         for line in dirty.stdout.splitlines()
         if line.strip()
         for part in line[3:].split(" -> ")
     ]
-    is_dirty = dirty.returncode == 0 and any(
-        not any(c == d or d in c.parents for d in skip) for c in changed
-    )
+    is_dirty = dirty.returncode == 0 and any(not _is_data(c, top) for c in changed)
     return commit.strip() + (" (with uncommitted changes)" if is_dirty else "")
 
 
@@ -420,7 +429,6 @@ def protocol(
     width: int,
     threshold: Thresholds,
     command: str,
-    data_dirs: Sequence[str | os.PathLike[str]] = (),
 ) -> dict[str, Any]:
     """What the report's numbers rest on."""
     episodes = sorted({str(r.eval_episodes) for rs in groups.values() for r in rs})
@@ -436,7 +444,7 @@ def protocol(
         "ci": stats.CI_DESCRIPTION,
         "iqm": "interquartile mean over seeds: scipy.stats.trim_mean(x, 0.25)",
         "threshold": env_thresholds(_envs(groups), threshold),
-        "commit": git_commit(ignore=data_dirs),
+        "commit": git_commit(),
         "versions": {d: _version(d) for d in ("stqe", "torch", "numpy", "scipy", "matplotlib")},
         "command": command,
     }
@@ -473,11 +481,9 @@ def build_report(
     stage: int = 10_000,
     command: str | None = None,
     pairs: Sequence[tuple[str, str]] = (),
-    out: str | os.PathLike[str] | None = None,
 ) -> tuple[list[Run], dict[str, Any]]:
     """Read the runs and compute every table (no files written); ``pairs``: (A, B) groups for
-    the paired-differences table (``--pair A:B``, stqe/experiments/pairs.py); ``out``: the
-    output directory, whose changes (like those under ``paths``) do not mark the commit dirty."""
+    the paired-differences table (``--pair A:B``, stqe/experiments/pairs.py)."""
     if stage <= 0:
         raise StqeError(f"--stage must be a positive number of env steps, got {stage}")
     runs = [load_run(p) for p in find_runs(paths)]
@@ -490,9 +496,7 @@ def build_report(
     table = stage_table(groups, stage)
     paired = paired_table(table, pairs)
     data: dict[str, Any] = {
-        "protocol": protocol(
-            groups, stage, threshold, command, [*paths, *([out] if out is not None else [])]
-        ),
+        "protocol": protocol(groups, stage, threshold, command),
         "runs": [
             {
                 "path": str(r.path),
@@ -538,9 +542,7 @@ def write_report(
         raise StqeError(
             f"--out '{out_dir}' is an existing file; pass a directory (created if missing)"
         )
-    runs, data = build_report(
-        paths, threshold=threshold, stage=stage, command=command, pairs=pairs, out=out_dir
-    )
+    runs, data = build_report(paths, threshold=threshold, stage=stage, command=command, pairs=pairs)
     out_dir.mkdir(parents=True, exist_ok=True)
     groups = group_runs(runs)
     cmap = colour_map(a for a, _ in groups)
