@@ -315,6 +315,29 @@ def test_fig11_mean_covers_the_steps_the_seeds_reached() -> None:
     np.testing.assert_allclose(mean, [1.0, 5.5, 6.0, 11.0, 3.0, 4.0])
 
 
+def test_steps_per_s_is_the_median_after_the_warm_up(tmp_path: Path) -> None:
+    """The final-return table's steps/s: per run, the median env_steps_per_s of the logging
+    windows wholly after the warm-up (this row's and the previous row's grad_step > 0)."""
+    from stqe.experiments.runs import median_rate
+
+    grad = np.array([0, 0, 5, 2505, 5005, 7505, 10005])
+    rate = np.array([4000.0, 3000.0, 900.0, 10.0, 12.0, 2.0, 11.0])  # warm-up fast, one slow
+    assert median_rate(grad, rate) == 10.5  # of 10, 12, 2, 11: the first trained window is out
+    assert math.isnan(median_rate(np.array([0, 0]), np.array([1.0, 2.0])))
+    run = make_run(tmp_path / "r", "sac", 0, 10_000, sac_return, steps=10_000,
+                   status={"status": "finished"})  # fmt: skip
+    with open(run / "train.csv", "w", newline="") as fh:
+        fh.write("env_step,grad_step,env_steps_per_s,wall_time\n")
+        for i, (g, r) in enumerate(zip(grad, rate, strict=True)):
+            fh.write(f"{500 * (i + 1)},{g},{r},{10.0 * (i + 1)}\n")
+    assert report.load_run(run).steps_per_s == 10.5
+    _, data = report.build_report([run])
+    (row,) = data["final_return"]
+    assert row["steps_per_s"]["values"] == [10.5] and row["seeds"][0]["steps_per_s"] == 10.5
+    md = report.write_report([run], tmp_path / "out").read_text()
+    assert "| 10.5 (10.5–10.5) |" in md
+
+
 def test_commit_mark_ignores_the_reports_own_data(tmp_path: Path) -> None:
     """The protocol's commit is marked dirty for changed code, not for changed logs of a run
     directory (one with status.json) that a running sweep is still writing, nor for a report's

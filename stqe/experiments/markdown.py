@@ -18,11 +18,12 @@ def _probe_cell(s: dict[str, Any] | None) -> str:
     return f"{s['mean']:+.3f} {_ci(s, '+.3f')}"
 
 
-def _hours_cell(s: dict[str, Any] | None) -> str:
+def _hours_cell(s: dict[str, Any] | None, digits: int = 2) -> str:
+    """``mean (min–max)`` of a per-run quantity (wall hours, steps/s); — without values."""
     if not s or s["n"] == 0:
         return "—"
     v = s["values"]
-    return f"{s['mean']:.2f} ({min(v):.2f}–{max(v):.2f})"
+    return f"{s['mean']:.{digits}f} ({min(v):.{digits}f}–{max(v):.{digits}f})"
 
 
 def _cell_md(s: dict[str, Any], bold: bool) -> str:
@@ -135,7 +136,9 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         " at that last evaluation (eval.csv bias_mean; > 0: overestimation; — where the probe"
         " is off). Wall time: hours per run, summed over the processes that ran it (train.csv"
         " wall_time; repeated steps after a resume count twice), mean (min–max); runs shared"
-        " the machine with others, so it is not a speed benchmark.",
+        " the machine with others, so it is not a speed benchmark. Steps/s: per run the median"
+        " of train.csv's env_steps_per_s over its logging windows after the warm-up (a busier"
+        " stretch moves it less than the total), mean (min–max).",
         "",
     ]
     rows = []
@@ -152,6 +155,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
                 f"{_num(r['mean_over_evals']['mean'])} {_ci(r['mean_over_evals'])}",
                 _probe_cell(r.get("probe_bias")),
                 _hours_cell(r.get("wall_hours")),
+                _hours_cell(r.get("steps_per_s"), digits=1),
                 per_seed,
             ]
         )
@@ -165,6 +169,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         "mean over evaluations",
         "probe bias",
         "wall time (h)",
+        "steps/s",
     ]
     lines += [
         *_md_table([*header, "per seed"], rows),

@@ -134,6 +134,7 @@ def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]
         over = [float(np.mean(r.eval["return_mean"])) for r in done]
         probe = [_last(r.eval.get("bias_mean")) for r in done]
         hours = [r.wall_s / 3600 for r in done]
+        rates = [r.steps_per_s for r in done]
         s = stats.summarize([v for _, v, _ in pairs])
         rows.append(
             {
@@ -143,6 +144,7 @@ def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]
                 "mean_over_evals": stats.summarize(over).to_dict(),
                 "probe_bias": stats.summarize(probe).to_dict(),
                 "wall_hours": stats.summarize(hours).to_dict(),
+                "steps_per_s": stats.summarize(rates).to_dict(),
                 "n_runs": len(runs),
                 "n_unfinished": len(runs) - len(done),
                 "seeds": [
@@ -153,8 +155,11 @@ def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]
                         "mean_over_evals": m,
                         "probe_bias": b,
                         "wall_hours": h,
+                        "steps_per_s": sp,
                     }
-                    for (sd, v, st), m, b, h in zip(pairs, over, probe, hours, strict=True)
+                    for (sd, v, st), m, b, h, sp in zip(
+                        pairs, over, probe, hours, rates, strict=True
+                    )
                 ],
             }
         )

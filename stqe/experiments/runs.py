@@ -49,6 +49,7 @@ class Run:
     reason: str
     reached: int  # env steps reached (status.json, else the last evaluation)
     wall_s: float = math.nan  # compute time over every process that ran it (train.csv)
+    steps_per_s: float = math.nan  # median training speed after the warm-up (train.csv)
 
     @property
     def last_eval_step(self) -> int:
@@ -197,8 +198,10 @@ def load_run(path: str | os.PathLike[str]) -> Run:
         source, reason = "status.json", str(st.get("reason") or "")
         reached = max(int(st.get("env_step") or 0), last)
         steps = int(st.get("steps") or steps)
+    wall_s, steps_per_s = run_timing(run_dir / "train.csv")
     return Run(
-        wall_s=run_seconds(run_dir / "train.csv"),
+        wall_s=wall_s,
+        steps_per_s=steps_per_s,
         path=run_dir,
         algo=str(run_cfg.get("label") or cfg["algo"]),  # a sweep variant keeps its own column
         env=str(run_cfg["env"]),
@@ -227,13 +230,26 @@ def segment_seconds(wall: np.ndarray) -> float:
     return float(w[ends].sum())
 
 
-def run_seconds(train_csv: Path) -> float:
-    """Compute time of a run from its train.csv (NaN without one or a readable wall_time)."""
+def median_rate(grad_step: np.ndarray, rate: np.ndarray) -> float:
+    """Median of train.csv's env_steps_per_s over the logging windows that lie wholly after the
+    warm-up (this row and the one before it have gradient steps): the run's typical speed,
+    which a stretch of a busier machine shifts less than it shifts the total wall time."""
+    trained = (grad_step > 0) & np.concatenate([[False], grad_step[:-1] > 0])
+    vals = rate[trained & np.isfinite(rate)]
+    return float(np.median(vals)) if vals.size else math.nan
+
+
+def run_timing(train_csv: Path) -> tuple[float, float]:
+    """(compute seconds, median env steps/s after the warm-up) of a run from its train.csv;
+    NaN for what it lacks."""
     try:
         cols = read_csv_columns(train_csv)
     except StqeError:
-        return math.nan
-    return segment_seconds(cols["wall_time"]) if "wall_time" in cols else math.nan
+        return math.nan, math.nan
+    seconds = segment_seconds(cols["wall_time"]) if "wall_time" in cols else math.nan
+    if "grad_step" in cols and "env_steps_per_s" in cols:
+        return seconds, median_rate(cols["grad_step"], cols["env_steps_per_s"])
+    return seconds, math.nan
 
 
 def _algo_key(algo: str) -> tuple[int, str]:
