@@ -10,6 +10,7 @@ sb3-contrib do, §4 pitfall 4). α is read once per env step, before the critic 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -34,7 +35,7 @@ def make_agent(cfg: Config, spaces: Any, device: torch.device) -> Agent:
     return Agent(cfg, spaces.obs_dim, spaces.act_dim, device)
 
 
-def make_adam(params: list[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
+def make_adam(params: Sequence[torch.Tensor], lr: float) -> torch.optim.Adam:
     """Adam with the fused kernel where this torch build offers it, else the foreach one."""
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)

@@ -445,8 +445,8 @@ def main(argv: list[str] | None = None) -> int:
         from stqe.runtime import flush_denormals
 
         flush_denormals()  # before anything starts torch's thread pool (runtime.py)
-    args = build_parser(_peek(argv, "--algo", "stqe"), _peek(argv, "--env", "Pendulum-v1"))
-    args = args.parse_args(argv)
+    parser = build_parser(_peek(argv, "--algo", "stqe"), _peek(argv, "--env", "Pendulum-v1"))
+    args = parser.parse_args(argv)
     try:
         commands = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot}
         return commands[args.command](args) if args.command in commands else args.func(args)

@@ -82,9 +82,10 @@ def check_spaces(env: gym.Env) -> Spaces:
     """Return the env's :class:`Spaces` or raise a StqeError naming the unsupported space."""
     act = env.action_space
     discrete = isinstance(act, gym.spaces.Discrete)
-    if discrete:
+    if isinstance(act, gym.spaces.Discrete):
         if int(act.n) < 1:
             raise StqeError(f"action space {act} has no actions")
+        n_act = int(act.n)
     elif not isinstance(act, gym.spaces.Box):
         raise StqeError(
             f"action space {act} is not supported: stqe needs a bounded Box action space "
@@ -99,6 +100,7 @@ def check_spaces(env: gym.Env) -> Spaces:
             )
         if np.any(act.high <= act.low):
             raise StqeError(f"action space {act} has high <= low in some dimension")
+        n_act = int(np.prod(act.shape))
     obs = env.observation_space
     if not isinstance(obs, gym.spaces.Box):
         raise StqeError(
@@ -106,7 +108,6 @@ def check_spaces(env: gym.Env) -> Spaces:
             "observation space (flatten dict observations with "
             "gymnasium.wrappers.FlattenObservation)"
         )
-    n_act = int(act.n) if discrete else int(np.prod(act.shape))
     return Spaces(int(np.prod(obs.shape)), n_act, discrete)
 
 
@@ -162,9 +163,12 @@ def warn_no_time_limit(env: gym.Env, calibrated: bool) -> None:
 def make_env(env: EnvSpec) -> gym.Env:
     """Create (or wrap) an environment so the agent acts in [−1, 1] (Box) or 0..n−1 (Discrete)."""
     raw = _make_raw(env)
-    if check_spaces(raw).discrete:
-        return ShiftDiscrete(raw) if int(raw.action_space.start) != 0 else raw
-    lo = np.full(raw.action_space.shape, -1.0, dtype=raw.action_space.dtype)
+    check_spaces(raw)  # Discrete or a bounded Box, else a StqeError
+    act = raw.action_space
+    if isinstance(act, gym.spaces.Discrete):
+        return ShiftDiscrete(raw) if int(act.start) != 0 else raw
+    assert isinstance(act, gym.spaces.Box)
+    lo = np.full(act.shape, -1.0, dtype=act.dtype)
     return RescaleAction(raw, lo, -lo)
 
 

@@ -110,7 +110,10 @@ def bias_probe(
     for seed in seeds:
         obs, _ = env.reset(seed=seed)
         done = False
-        o_l, a_l, r_l, lp_l = [], [], [], []
+        o_l: list[np.ndarray] = []
+        a_l: list[np.ndarray] = []
+        r_l: list[float] = []
+        lp_l: list[float] = []
         while not done and len(r_l) < max_pairs_per_episode:
             x = torch.as_tensor(np.asarray(obs, np.float32), device=agent.device)[None]
             a, logp = agent.actor.sample(x, noise)

@@ -61,7 +61,9 @@ class _Stacked:
         optimisers: list[torch.optim.Optimizer],
         lr: float,
     ) -> None:
-        self.params = [nn.Parameter(_stack(ps)) for ps in zip(*per_agent, strict=True)]
+        self.params: list[Tensor] = [
+            nn.Parameter(_stack(ps)) for ps in zip(*per_agent, strict=True)
+        ]
         self.opt = make_adam(self.params, lr)
         for j, group_param in enumerate(self.params):
             members = [ps[j] for ps in per_agent]
@@ -159,7 +161,11 @@ class SeedGroup:
         n = len(layers)
         for i, (w, b) in enumerate(layers):  # nn.Linear layout: w (S, out, in), b (S, out)
             # fp32 thin layers under bf16, as the single run's actor (nn/mixed.py)
-            h = affine(i, n, lambda x, w=w, b=b: torch.baddbmm(b.unsqueeze(1), x, w.mT), h)
+
+            def layer(x: Tensor, w: Tensor = w, b: Tensor = b) -> Tensor:
+                return torch.baddbmm(b.unsqueeze(1), x, w.mT)
+
+            h = affine(i, n, layer, h)
             if i < n - 1:
                 h = h.relu()
         mu, log_std = gaussian_head(h)

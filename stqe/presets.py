@@ -89,7 +89,7 @@ def _env_tables(algo: str) -> dict[str, dict[str, Any]]:
         import tomllib
     else:  # pragma: no cover
         import tomli as tomllib
-    text = resources.files("stqe").joinpath("hyperparams", f"{algo}.toml").read_text()
+    text = resources.files("stqe").joinpath("hyperparams").joinpath(f"{algo}.toml").read_text()
     return tomllib.loads(text)
 
 

@@ -6,7 +6,7 @@ observation that follows a time-limit cut). Sampling is one indexing op for all 
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
         self.capacity, self.device = capacity, device
-        f32 = dict(dtype=torch.float32, device=device)
+        f32: dict[str, Any] = {"dtype": torch.float32, "device": device}
         self.obs = torch.zeros(capacity, obs_dim, **f32)
         self.act = torch.zeros(capacity, act_dim, **f32)
         self.rew = torch.zeros(capacity, 1, **f32)
@@ -123,7 +123,7 @@ class ReplayBuffer:
     def load_state_dict(self, state: dict[str, object]) -> None:
         if state["capacity"] != self.capacity:
             raise ValueError(f"buffer capacity {state['capacity']} != {self.capacity}")
-        self.total = int(state["total"])  # type: ignore[arg-type]
+        self.total = int(state["total"])  # type: ignore[call-overload]
         for k in _FIELDS:
             src = state[k]
             assert isinstance(src, Tensor)

@@ -175,7 +175,7 @@ def _stop_on_signals() -> Iterator[dict[str, int | None]]:
     """SIGINT/SIGTERM set a flag that the loop checks after each env step (a second signal
     interrupts at once). Outside the main thread no handlers can be installed: no-op."""
     flag: dict[str, int | None] = {"signum": None}
-    previous: dict[int, Any] = {}
+    previous: dict[signal.Signals, Any] = {}
 
     def handler(signum: int, frame: Any) -> None:
         if flag["signum"] is not None:
@@ -241,7 +241,7 @@ class Trainer:
         if discrete:  # the env's own first action (ShiftDiscrete adds it; predict returns it)
             self.action_start = int(getattr(self.env, "start", 0))
         else:  # the environment's own bounds (RescaleAction inside)
-            raw = self.env.env.action_space
+            raw = self.env.env.action_space  # type: ignore[attr-defined]
             self.action_low = np.asarray(raw.low, np.float64)
             self.action_high = np.asarray(raw.high, np.float64)
         self.obs_shape = tuple(self.env.observation_space.shape or ())

@@ -166,9 +166,10 @@ def fig_stage_table(table: dict[str, Any], width: int, path: Path) -> Path:
         if not t["stages"]:
             ax.text(0.5, 0.5, "no stage covered completely by any run", ha="center")
             continue
-        text, bold = [], []
+        text: list[list[str]] = []
+        bold: list[tuple[int, int] | None] = []
         for row in t["stages"]:
-            line = []
+            line: list[str] = []
             for a in t["algos"]:
                 s = row["cells"][a]
                 line.append(_cell_short(s))

@@ -212,14 +212,14 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
     ]
     rows = []
     for g in st["groups"]:
-        per_seed = []
+        seed_cells: list[str] = []
         for s in g["seeds"]:
             if s["step"] is not None:
-                per_seed.append(f"s{s['seed']}: {s['step']:,}")
+                seed_cells.append(f"s{s['seed']}: {s['step']:,}")
             elif s["finished"]:
-                per_seed.append(f"s{s['seed']}: not reached")
+                seed_cells.append(f"s{s['seed']}: not reached")
             else:
-                per_seed.append(
+                seed_cells.append(
                     f"s{s['seed']}: not reached by {s['last_eval_step']:,} ({s['status']})"
                 )
         med = "—" if not g["reached"] else f"{g['median']:,.0f}"
@@ -230,7 +230,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
                 f"{g['threshold']:g}",
                 f"{g['reached']}/{g['n']}",
                 med,
-                ", ".join(per_seed),
+                ", ".join(seed_cells),
             ]
         )
     head = ["algo", "env", "threshold", "reached", "median step", "per seed"]

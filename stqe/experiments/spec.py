@@ -15,6 +15,7 @@ table or run; nothing is created on disk for a bad spec. This module imports no 
 from __future__ import annotations
 
 import re
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -263,7 +264,9 @@ def from_flags(
     dup = sorted({a for a in names if names.count(a) > 1})
     if dup:
         raise StqeError(f"--algos lists '{dup[0]}' twice")
-    entries = [(a, a, {}, "command line") for a in names]
+    entries: list[tuple[str, str, dict[str, Any], str]] = [
+        (a, a, {}, "command line") for a in names
+    ]
     return build(
         entries,
         list(envs) if envs else ["Pendulum-v1"],
@@ -277,11 +280,11 @@ def from_flags(
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
-    try:
+    if sys.version_info >= (3, 11):
         import tomllib
-    except ImportError:  # pragma: no cover - Python 3.10
+    else:  # pragma: no cover - Python 3.10
         try:
-            import tomli as tomllib  # type: ignore[no-redef]
+            import tomli as tomllib
         except ImportError:
             raise StqeError(
                 "reading a TOML sweep file needs Python >= 3.11 or `pip install tomli`"

@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -38,7 +39,8 @@ class EnsembleLinear(nn.Module):
 
         ``members`` (a long tensor of member indices) restricts the pass to a subset, E' = len.
         """
-        w, b = self.weight, self.bias
+        w: Tensor = self.weight
+        b: Tensor = self.bias
         if members is not None:
             w, b = w.index_select(0, members), b.index_select(0, members)
         return ensemble_mlp(x, [(w, b)])  # one layer: the shared baddbmm, no ReLU
@@ -54,7 +56,11 @@ def ensemble_mlp(x: Tensor, layers: list[tuple[Tensor, Tensor]]) -> Tensor:
     for i, (w, b) in enumerate(layers):
         if x.dim() == 2:
             x = x.expand(w.shape[0], *x.shape)  # stride-0 view, no copy
-        x = affine(i, n, lambda h, w=w, b=b: torch.baddbmm(b, h, w), x)
+
+        def layer(h: Tensor, w: Tensor = w, b: Tensor = b) -> Tensor:
+            return torch.baddbmm(b, h, w)
+
+        x = affine(i, n, layer, x)
         if i < n - 1:
             x = x.relu_()  # in place: baddbmm's backward does not need its output
     return x
@@ -70,8 +76,11 @@ class EnsembleMLP(nn.Module):
             EnsembleLinear(members, a, b) for a, b in itertools.pairwise(sizes)
         )
 
+    def _linears(self) -> list[EnsembleLinear]:
+        return [cast(EnsembleLinear, layer) for layer in self.layers]
+
     def forward(self, x: Tensor, members: Tensor | None = None) -> Tensor:
-        wb = [(layer.weight, layer.bias) for layer in self.layers]
+        wb: list[tuple[Tensor, Tensor]] = [(lin.weight, lin.bias) for lin in self._linears()]
         if members is not None:
             wb = [(w.index_select(0, members), b.index_select(0, members)) for w, b in wb]
         return ensemble_mlp(x, wb)
