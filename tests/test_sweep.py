@@ -190,6 +190,36 @@ def test_flags_and_toml_give_the_same_runs(tmp_path: Path) -> None:
     ).runs  # fmt: skip
 
 
+def test_runs_are_handed_out_seed_by_seed_resumable_first() -> None:
+    """A sweep starts its runs seed by seed over every env and algorithm (so a stopped sweep
+    leaves whole seeds for `stqe report --pair`), runs with a checkpoint before all others."""
+    from stqe.experiments.sweep import run_order
+
+    spec = from_flags(
+        ["stqe", "aqe"], ["Pendulum-v1", "MountainCarContinuous-v0"], "0-1", "sw",
+        overrides={"steps": 300, "warmup": 50},
+    )  # fmt: skip
+    names = [r.run_dir for r in spec.runs]  # the spec's own order: algo, env, seed
+    assert names[:2] == ["stqe/Pendulum-v1/s0", "stqe/Pendulum-v1/s1"]
+    order = [names[i] for i in run_order(spec.runs, [False] * len(names))]
+    assert order == [
+        "stqe/Pendulum-v1/s0",
+        "aqe/Pendulum-v1/s0",
+        "stqe/MountainCarContinuous-v0/s0",
+        "aqe/MountainCarContinuous-v0/s0",
+        "stqe/Pendulum-v1/s1",
+        "aqe/Pendulum-v1/s1",
+        "stqe/MountainCarContinuous-v0/s1",
+        "aqe/MountainCarContinuous-v0/s1",
+    ]
+    resumable = [n in ("aqe/Pendulum-v1/s1", "stqe/MountainCarContinuous-v0/s1") for n in names]
+    order = [names[i] for i in run_order(spec.runs, resumable)]
+    # checkpoints first (among them the same seed, env, algorithm order), then the rest
+    assert order[:2] == ["aqe/Pendulum-v1/s1", "stqe/MountainCarContinuous-v0/s1"]
+    assert order[2:4] == ["stqe/Pendulum-v1/s0", "aqe/Pendulum-v1/s0"]
+    assert sorted(order) == sorted(names)
+
+
 def test_per_algo_overrides_variants_and_flags(tmp_path: Path) -> None:
     path = _toml(
         tmp_path / "s.toml",

@@ -23,6 +23,7 @@ import signal
 import sys
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -178,6 +179,13 @@ class Sweep:
 
         states = self.plan()
         todo = [i for i, s in enumerate(states) if s.action != "skipped" and s.status != "running"]
+        todo = [
+            todo[j]
+            for j in run_order(
+                [states[i].spec for i in todo],
+                [(states[i].path / "checkpoint.pt").is_file() for i in todo],
+            )
+        ]
         cores = cpu_count()
         if self.spec.backend == "local":
             self.jobs = self.spec.jobs or cores
@@ -436,6 +444,19 @@ class Sweep:
             )
         except OSError as exc:
             raise StqeError(f"cannot use --out '{self.out}': {exc.strerror or exc}") from None
+
+
+def run_order(specs: Sequence[RunSpec], resumable: Sequence[bool]) -> list[int]:
+    """The order in which a sweep hands its runs to the backend (indices into ``specs``): the
+    runs with a checkpoint first (finish what was started), then seed by seed, each seed on every
+    env and algorithm before the next seed. So a sweep stopped part-way leaves whole seeds, which
+    ``stqe report --pair`` compares on the same seeds, rather than whole algorithms."""
+    seeds = list(dict.fromkeys(s.seed for s in specs))
+    envs = list(dict.fromkeys(s.env for s in specs))
+    return sorted(
+        range(len(specs)),
+        key=lambda i: (not resumable[i], seeds.index(specs[i].seed), envs.index(specs[i].env), i),
+    )
 
 
 def threads_label(sweep: Sweep, todo: list[int]) -> str:
