@@ -1,6 +1,9 @@
 """Run logging: CSV files always, TensorBoard events when tensorboard is installed.
 
-Rows are appended and flushed as they come, so a stopped run keeps everything logged so far.
+Rows are appended and flushed as they come, so a stopped run keeps everything logged so far. A
+CSV that something else replaces or deletes while the run writes it (``git checkout`` of a
+committed run directory, a sync tool) is put back from the run's own open file before the next
+row, with a warning: otherwise every later row would go to a file no path names any more.
 Files are opened at the first row, not before: loading a run directory to evaluate it never
 touches its logs. A resumed run passes the row counts recorded in its checkpoint: each CSV is
 first cut back to that many rows (the rows a killed process wrote after its checkpoint), and
@@ -12,6 +15,8 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
+import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +61,8 @@ class CsvLog:
             self._resume = False
         try:
             new = not self.path.exists() or self.path.stat().st_size == 0
-            self._fh = open(self.path, "a", newline="")  # noqa: SIM115 - kept open for the run
+            # a+: appends, and can read back what it wrote (``_restore_if_replaced``)
+            self._fh = open(self.path, "a+", newline="")  # noqa: SIM115 - kept open for the run
             self._w = csv.DictWriter(self._fh, fieldnames=self.fields, extrasaction="ignore")
             if new:
                 self._w.writeheader()
@@ -64,10 +70,34 @@ class CsvLog:
         except OSError as exc:
             raise disk_error(exc, self.path) from None
 
+    def _restore_if_replaced(self) -> None:
+        """If ``path`` no longer names the file this log writes (deleted, or replaced by another
+        file), write the open file's whole content back to ``path`` and go on appending there."""
+        mine = os.fstat(self._fh.fileno())
+        try:
+            now = os.stat(self.path)
+            if (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino):
+                return
+        except FileNotFoundError:
+            pass
+        self._fh.seek(0)
+        text = self._fh.read()
+        self._fh.close()
+        self._fh = None
+        save_bytes(text.encode(), self.path)
+        self._fh = open(self.path, "a+", newline="")  # noqa: SIM115 - kept open for the run
+        self._w = csv.DictWriter(self._fh, fieldnames=self.fields, extrasaction="ignore")
+        warnings.warn(
+            f"'{self.path}' was replaced or deleted while this run wrote it (a git checkout or "
+            f"sync of the run directory?); restored it with the run's {self.rows} rows",
+            stacklevel=4,
+        )
+
     def write(self, row: dict[str, Any]) -> None:
         if self._fh is None:
             self._open()
         try:
+            self._restore_if_replaced()
             self._w.writerow({k: _fmt(row.get(k, "")) for k in self.fields})
             self._fh.flush()
         except OSError as exc:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,6 +25,7 @@ import torch
 
 import stqe
 from stqe import SAC
+from stqe.callbacks import BaseCallback
 from stqe.replay import ReplayBuffer
 from stqe.status import read_status
 
@@ -204,6 +206,39 @@ def test_api_load_of_a_run_directory_continues_it(tiny_overrides, tmp_path):
     second.close()
     assert second.num_timesteps == 800
     _assert_same_run(tmp_path / "whole", tmp_path / "parts")
+
+
+def test_a_log_replaced_or_deleted_under_a_running_run_is_put_back(tiny_overrides, tmp_path):
+    """A `git checkout` of a committed run directory while the run writes it puts older copies
+    of its CSVs at their paths (new files); a sync tool may delete one. The run writes its own
+    file back before its next row, with a warning, so its logs come out whole."""
+    kw = {**tiny_overrides, "eval_every": 200, "log_every": 50, "checkpoint_every": 200}
+    whole = SAC("Pendulum-v1", seed=1, run_dir=tmp_path / "whole", tensorboard=False, **kw)
+    whole.learn(800)
+    whole.close()
+    run, old = tmp_path / "hit", tmp_path / "committed"
+    old.mkdir()
+
+    class Checkout(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps == 250:  # the state a commit recorded
+                for name in ("train.csv", "eval.csv"):
+                    shutil.copy(run / name, old / name)
+            elif self.num_timesteps == 520:  # checkout: the old content, as a new file
+                for name in ("train.csv", "eval.csv"):
+                    shutil.copy(old / name, run / f".{name}.new")
+                    os.replace(run / f".{name}.new", run / name)
+            elif self.num_timesteps == 700:
+                (run / "eval.csv").unlink()
+            return True
+
+    hit = SAC("Pendulum-v1", seed=1, run_dir=run, tensorboard=False, **kw)
+    with pytest.warns(UserWarning, match="replaced or deleted while this run wrote it") as got:
+        hit.learn(800, callback=Checkout())
+    hit.close()
+    restored = {str(w.message).split("'")[1] for w in got}
+    assert restored == {str(run / "train.csv"), str(run / "eval.csv")}
+    _assert_same_run(tmp_path / "whole", run)
 
 
 def test_tensorboard_resumes_at_the_checkpoint_step(references, tmp_path):
