@@ -220,6 +220,23 @@ def test_runs_are_handed_out_seed_by_seed_resumable_first() -> None:
     assert sorted(order) == sorted(names)
 
 
+def test_dry_run_lists_the_runs_in_hand_out_order(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "sw"
+    argv = ["--algos", "sac", "aqe", "--seeds", "0-1", "--steps", "300", "--warmup", "50"]
+    assert main([*argv, "--out", str(out), "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [ln.split()[0] for ln in lines] == ["1.", "2.", "3.", "4."]
+    assert [ln.split()[-1].split("sw/")[1] for ln in lines] == [
+        "sac/Pendulum-v1/s0",
+        "aqe/Pendulum-v1/s0",
+        "sac/Pendulum-v1/s1",
+        "aqe/Pendulum-v1/s1",
+    ]
+    assert not out.exists()  # a dry run creates nothing
+
+
 def test_per_algo_overrides_variants_and_flags(tmp_path: Path) -> None:
     path = _toml(
         tmp_path / "s.toml",

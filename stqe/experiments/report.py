@@ -430,10 +430,7 @@ def _binning_rule(width: int) -> str:
 
 
 def protocol(
-    groups: dict[tuple[str, str], list[Run]],
-    width: int,
-    threshold: Thresholds,
-    command: str,
+    groups: dict[tuple[str, str], list[Run]], width: int, threshold: Thresholds, command: str
 ) -> dict[str, Any]:
     """What the report's numbers rest on."""
     episodes = sorted({str(r.eval_episodes) for rs in groups.values() for r in rs})

@@ -171,6 +171,17 @@ class Sweep:
             return threads_per_job(self.jobs)
         return 1
 
+    def todo(self) -> list[int]:
+        """Indices of the planned runs this invocation would hand out, in :func:`run_order`
+        (not the finished ones, nor those running in another process)."""
+        states = self.states
+        todo = [i for i, s in enumerate(states) if s.action != "skipped" and s.status != "running"]
+        order = run_order(
+            [states[i].spec for i in todo],
+            [(states[i].path / "checkpoint.pt").is_file() for i in todo],
+        )
+        return [todo[j] for j in order]
+
     # -------------------------------------------------------------------------------- running
     def run(self) -> int:
         """Run the sweep; 0 when every run finished, 1 when any failed (or is busy elsewhere),
@@ -178,14 +189,7 @@ class Sweep:
         from stqe.experiments.local import cpu_count
 
         states = self.plan()
-        todo = [i for i, s in enumerate(states) if s.action != "skipped" and s.status != "running"]
-        todo = [
-            todo[j]
-            for j in run_order(
-                [states[i].spec for i in todo],
-                [(states[i].path / "checkpoint.pt").is_file() for i in todo],
-            )
-        ]
+        todo = self.todo()
         cores = cpu_count()
         if self.spec.backend == "local":
             self.jobs = self.spec.jobs or cores
@@ -569,10 +573,16 @@ def run_cli(args: argparse.Namespace) -> int:
     spec = spec_from_args(args)
     sweep = Sweep(spec, command=command_line(args), tensorboard=not args.no_tensorboard)
     if args.dry_run:
-        for s in sweep.plan():
+        states = sweep.plan()
+        todo = sweep.todo()
+        rest = [i for i in range(len(states)) if i not in set(todo)]
+        for k, i in enumerate([*todo, *rest]):  # in the order the runs would be handed out
+            s = states[i]
             note = f" ({s.reason})" if s.reason else ""
-            todo = "skip" if s.action == "skipped" else "run"
-            print(f"{todo:4s} {s.status:11s} {s.env_step:>8d}  {spec.out / s.spec.run_dir}{note}")
+            what = (
+                f"{k + 1:>3d}." if k < len(todo) else ("skip" if s.action == "skipped" else "busy")
+            )
+            print(f"{what:4s} {s.status:11s} {s.env_step:>8d}  {spec.out / s.spec.run_dir}{note}")
         return 0
     return sweep.run()
 
