@@ -253,6 +253,9 @@ class Trainer:
         self.probe = ProbeStreams(r.seed, self.device)
         self.run_dir = run_dir
         self._lock: RunLock | None = None
+        # status, reason (and steps) of this process's last explicit status: every heartbeat
+        # writes them again, so a status.json replaced under the run (a git checkout) heals
+        self._status_fixed: dict[str, Any] = {}
         if run_dir is not None and not resumed:
             prepare_run_dir(run_dir)
             self._lock = RunLock(run_dir)
@@ -632,9 +635,11 @@ class Trainer:
             **extra,
         }
         if status is not None:
-            fields["status"] = status
-        if reason is not None:
-            fields["reason"] = reason
+            steps = extra.get("steps", self._status_fixed.get("steps"))
+            self._status_fixed = {"status": status, "reason": reason or ""}
+            if steps is not None:
+                self._status_fixed["steps"] = steps
+        fields.update(self._status_fixed)
         if not (self.run_dir / STATUS_FILE).exists():
             fields.setdefault("status", "running")
             fields.setdefault("steps", self.cfg.run.steps)

@@ -11,6 +11,7 @@ the replay buffer's save-as-of-the-last-episode-end.
 from __future__ import annotations
 
 import csv
+import json
 import os
 import random
 import shutil
@@ -210,14 +211,16 @@ def test_api_load_of_a_run_directory_continues_it(tiny_overrides, tmp_path):
 
 def test_a_log_replaced_or_deleted_under_a_running_run_is_put_back(tiny_overrides, tmp_path):
     """A `git checkout` of a committed run directory while the run writes it puts older copies
-    of its CSVs at their paths (new files); a sync tool may delete one. The run writes its own
-    file back before its next row, with a warning, so its logs come out whole."""
+    of its CSVs and status.json at their paths (new files); a sync tool may delete one. The run
+    writes its own CSV back before its next row, with a warning, so its logs come out whole,
+    and its next status heartbeat writes its true state."""
     kw = {**tiny_overrides, "eval_every": 200, "log_every": 50, "checkpoint_every": 200}
     whole = SAC("Pendulum-v1", seed=1, run_dir=tmp_path / "whole", tensorboard=False, **kw)
     whole.learn(800)
     whole.close()
     run, old = tmp_path / "hit", tmp_path / "committed"
     old.mkdir()
+    healed: list[tuple[str, str, int, int]] = []
 
     class Checkout(BaseCallback):
         def _on_step(self) -> bool:
@@ -228,6 +231,11 @@ def test_a_log_replaced_or_deleted_under_a_running_run_is_put_back(tiny_override
                 for name in ("train.csv", "eval.csv"):
                     shutil.copy(old / name, run / f".{name}.new")
                     os.replace(run / f".{name}.new", run / name)
+                committed = {"status": "interrupted", "reason": "stopped by SIGTERM", "steps": 9}
+                (run / "status.json").write_text(json.dumps(committed))
+            elif self.num_timesteps == 560:  # the heartbeat at 550 wrote the true state back
+                st = json.loads((run / "status.json").read_text())
+                healed.append((st["status"], st["reason"], st["steps"], st["env_step"]))
             elif self.num_timesteps == 700:
                 (run / "eval.csv").unlink()
             return True
@@ -236,6 +244,7 @@ def test_a_log_replaced_or_deleted_under_a_running_run_is_put_back(tiny_override
     with pytest.warns(UserWarning, match="replaced or deleted while this run wrote it") as got:
         hit.learn(800, callback=Checkout())
     hit.close()
+    assert healed == [("running", "", 800, 550)]
     restored = {str(w.message).split("'")[1] for w in got}
     assert restored == {str(run / "train.csv"), str(run / "eval.csv")}
     _assert_same_run(tmp_path / "whole", run)
