@@ -61,14 +61,18 @@ class CsvLog:
             self._resume = False
         try:
             new = not self.path.exists() or self.path.stat().st_size == 0
-            # a+: appends, and can read back what it wrote (``_restore_if_replaced``)
-            self._fh = open(self.path, "a+", newline="")  # noqa: SIM115 - kept open for the run
-            self._w = csv.DictWriter(self._fh, fieldnames=self.fields, extrasaction="ignore")
+            self._attach()
             if new:
                 self._w.writeheader()
                 self._fh.flush()
         except OSError as exc:
             raise disk_error(exc, self.path) from None
+
+    def _attach(self) -> None:
+        """Open ``path`` for the run (a+: appends, and can read back what it wrote for
+        ``_restore_if_replaced``) and the CSV writer over it."""
+        self._fh = open(self.path, "a+", newline="")  # noqa: SIM115 - kept open for the run
+        self._w = csv.DictWriter(self._fh, fieldnames=self.fields, extrasaction="ignore")
 
     def _restore_if_replaced(self) -> None:
         """If ``path`` no longer names the file this log writes (deleted, or replaced by another
@@ -85,8 +89,7 @@ class CsvLog:
         self._fh.close()
         self._fh = None
         save_bytes(text.encode(), self.path)
-        self._fh = open(self.path, "a+", newline="")  # noqa: SIM115 - kept open for the run
-        self._w = csv.DictWriter(self._fh, fieldnames=self.fields, extrasaction="ignore")
+        self._attach()
         warnings.warn(
             f"'{self.path}' was replaced or deleted while this run wrote it (a git checkout or "
             f"sync of the run directory?); restored it with the run's {self.rows} rows",

@@ -195,11 +195,12 @@ def fig_stage_table(table: dict[str, Any], width: int, path: Path) -> Path:
 
 
 def _step_values(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """Value of the step function (x, y) at ``grid``: the last value at or before each point,
-    NaN before x's first point and after its last (a run says nothing past where it stopped)."""
+    """Value of the step function (x, y), x non-empty, at ``grid``: the last value at or before
+    each point, NaN before x's first point and after its last (a run says nothing past where it
+    stopped)."""
     idx = np.searchsorted(x, grid, side="right") - 1
-    inside = (idx >= 0) & (grid <= (x[-1] if x.size else -np.inf))
-    return np.where(inside, y[np.clip(idx, 0, None)] if x.size else np.nan, np.nan)
+    inside = (idx >= 0) & (grid <= x[-1])
+    return np.where(inside, y[np.clip(idx, 0, None)], np.nan)
 
 
 def _mean_over_reached(
