@@ -237,6 +237,24 @@ def test_dry_run_lists_the_runs_in_hand_out_order(
     assert not out.exists()  # a dry run creates nothing
 
 
+def test_hand_out_keeps_the_grid_seed_order_when_a_later_seed_comes_first(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With SAC seed 0 finished, the first pending run is SAC seed 1; the sweep must still hand
+    out seed 0 (AQE's) before seed 1 (found by the seed study: STQE seed 4 went before AQE 2)."""
+    out = tmp_path / "sw"
+    assert main(["--algos", "sac", "--seeds", "0", "--out", str(out), *flags()]) == 0
+    capsys.readouterr()
+    argv = ["--algos", "sac", "aqe", "--seeds", "0-1", "--out", str(out), *flags()]
+    assert main([*argv, "--dry-run"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if not ln.startswith("skip")]
+    assert [ln.split()[-1].split("sw/")[1] for ln in lines] == [
+        "aqe/Pendulum-v1/s0",
+        "sac/Pendulum-v1/s1",
+        "aqe/Pendulum-v1/s1",
+    ]
+
+
 def test_per_algo_overrides_variants_and_flags(tmp_path: Path) -> None:
     path = _toml(
         tmp_path / "s.toml",

@@ -175,12 +175,14 @@ class Sweep:
         """Indices of the planned runs this invocation would hand out, in :func:`run_order`
         (not the finished ones, nor those running in another process)."""
         states = self.states
-        todo = [i for i, s in enumerate(states) if s.action != "skipped" and s.status != "running"]
+        todo = {i for i, s in enumerate(states) if s.action != "skipped" and s.status != "running"}
+        # Ranked over the whole grid, so seeds keep the grid's order even when the first
+        # pending run is of a later seed (a finished algorithm's last seed came first).
         order = run_order(
-            [states[i].spec for i in todo],
-            [(states[i].path / "checkpoint.pt").is_file() for i in todo],
+            [s.spec for s in states],
+            [i in todo and (s.path / "checkpoint.pt").is_file() for i, s in enumerate(states)],
         )
-        return [todo[j] for j in order]
+        return [i for i in order if i in todo]
 
     # -------------------------------------------------------------------------------- running
     def run(self) -> int:
