@@ -176,11 +176,10 @@ class Sweep:
         (not the finished ones, nor those running in another process)."""
         states = self.states
         todo = {i for i, s in enumerate(states) if s.action != "skipped" and s.status != "running"}
-        # Ranked over the whole grid, so seeds keep the grid's order even when the first
-        # pending run is of a later seed (a finished algorithm's last seed came first).
+        # Ranked over the whole grid, then filtered: the seeds keep the grid's order even when
+        # the first run to do is of a later seed.
         order = run_order(
-            [s.spec for s in states],
-            [i in todo and (s.path / "checkpoint.pt").is_file() for i, s in enumerate(states)],
+            [s.spec for s in states], [(s.path / "checkpoint.pt").is_file() for s in states]
         )
         return [i for i in order if i in todo]
 
