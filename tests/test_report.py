@@ -29,7 +29,7 @@ import pytest
 from scipy import stats as sst
 
 from stqe.errors import StqeError
-from stqe.experiments import report, stats
+from stqe.experiments import pairs, report, stats
 
 REPO = Path(__file__).resolve().parents[1]
 EVAL_COLS = [
@@ -404,7 +404,9 @@ def test_paired_differences_by_stage(sweep: Path, tmp_path: Path) -> None:
     assert by["20–30k"]["verdict"] == "stqe better"
     text = md.read_text()
     assert "## Paired differences by stage (same seeds)" in text
-    assert "| 20–30k | +1.0 [+1.0, +1.0] | 3 | 3/3 | stqe better |" in text
+    assert by["20–30k"]["sign_test_p"] == pytest.approx(0.25)  # 3 of 3: 2 · 0.5**3
+    assert by["20–30k"]["t_test_p"] == 0.0  # three identical non-zero differences
+    assert "| 20–30k | +1.0 [+1.0, +1.0] | 3 | 3/3 | 0.25 | <0.001 | stqe better |" in text
 
     # differences of +1, -1 and +3 across seeds: the interval spans 0 -> tied; 2 pairs -> n<3
     root = tmp_path / "mixed"
@@ -419,6 +421,23 @@ def test_paired_differences_by_stage(sweep: Path, tmp_path: Path) -> None:
     assert row["diff"]["mean"] == pytest.approx(1.0) and row["a_ahead"] == 2
     assert row["diff"]["ci_low"] < 0 < row["diff"]["ci_high"] and row["verdict"] == "tied"
     assert zy["stages"][0]["seeds"] == [0, 1] and zy["stages"][0]["verdict"] == "tied (n<3)"
+
+    # p-values by hand. Differences 1, -1, 3: mean 1, sd 2, t = 1/(2/sqrt 3) = 0.866 on 2 df;
+    # t with 2 df has F(t) = 1/2 + t / (2 sqrt(2 + t²)), so the two-sided p = 1 - t / sqrt(2 + t²)
+    # = 0.478
+    assert row["t_test_p"] == pytest.approx(1 - 0.8660254 / math.sqrt(2 + 0.75), rel=1e-6)
+    assert row["sign_test_p"] == pytest.approx(1.0)  # 2 of 3 ahead: as likely as not
+    assert pairs.sign_test_p([1.0, 2.0, 0.0, 3.0, 4.0]) == pytest.approx(0.125)  # tie dropped
+    assert math.isnan(pairs.sign_test_p([0.0, 0.0])) and math.isnan(pairs.t_test_p([1.0]))
+    assert pairs.t_test_p([0.0, 0.0, 0.0]) == 1.0
+
+    # the bootstrap interval alone is too narrow with few pairs: 0.2, 0.3, 0.4, 0.6, 1.5 has a
+    # percentile interval above 0 but a paired t-test p = 0.063 (t = 2.558 on 4 df) -> tied
+    loose = stats.summarize([0.2, 0.3, 0.4, 0.6, 1.5])
+    t_p = pairs.t_test_p([0.2, 0.3, 0.4, 0.6, 1.5])
+    assert loose.ci_low > 0 and t_p == pytest.approx(0.06274, abs=1e-4)
+    assert pairs.verdict(loose, "x", "y", t_p) == "tied"
+    assert pairs.verdict(loose, "x", "y", 0.01) == "x better"
 
     # groups that share no seed yet: one line instead of a table of dashes
     make_run(root, "w", 7, 10_000, lambda st, sd: -150.0, steps=10_000)

@@ -5,17 +5,34 @@ actions and their evaluation start states (``stqe/seeding.py``): common random n
 per-seed difference of their stage means, A(s) − B(s), removes the between-seed spread that
 widens the two separate intervals of Table 1, and answers "is A better than B at this stage?"
 more sharply. Per stage: the mean of the per-seed differences with its 95 % percentile bootstrap
-interval (the same estimator as Table 1, ``stats.summarize``), the number of paired seeds, and in
-how many of them A is ahead. A verdict needs at least ``stats.MIN_SEEDS_FOR_BEST`` pairs and an
-interval that excludes 0.
+interval (the same estimator as Table 1, ``stats.summarize``), the number of paired seeds, in
+how many of them A is ahead, and two small-sample tests of "no difference": the exact two-sided
+sign test (``scipy.stats.binomtest`` on the signs of the non-zero differences) and the two-sided
+paired t-test (``scipy.stats.ttest_1samp`` of the differences against 0; exact for normal
+differences).
+
+A verdict needs at least ``stats.MIN_SEEDS_FOR_BEST`` pairs, a bootstrap interval that excludes 0
+*and* a paired t-test p below ``ALPHA``. The second condition is there because the percentile
+bootstrap is too narrow with few seeds: over n values its interval is roughly mean ± 1.96·s/√n
+shrunk by √((n − 1)/n), where Student's t with n − 1 degrees of freedom asks for ± 2.78·s/√n at
+n = 5 (the bootstrap's plug-in standard error; Efron & Tibshirani, *An Introduction to the
+Bootstrap*, 1993), so with 4–5 seeds the bootstrap alone calls differences "better" that a
+t-test does not. The sign test assumes nothing about the shape of the differences
+but cannot reach p < 0.05 with fewer than 6 pairs (5 of 5 gives p = 0.0625); it is shown, not
+used in the verdict.
 
 Reads only the stage table (``report.stage_table``) built from run directories.
 """
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
+from scipy import stats as _st
 
 from stqe.errors import StqeError
 from stqe.experiments import stats
@@ -37,11 +54,47 @@ def parse_pairs(values: Sequence[str] | None) -> list[tuple[str, str]]:
     return pairs
 
 
-def verdict(s: stats.Summary, a: str, b: str, min_n: int = stats.MIN_SEEDS_FOR_BEST) -> str:
-    """ "A better" / "B better" when the interval of A − B excludes 0, else "tied"; "tied
-    (n<3)" with fewer than ``min_n`` pairs."""
+#: Two-sided level of the paired t-test a verdict needs (see the module docstring).
+ALPHA = 0.05
+
+
+def sign_test_p(diffs: Sequence[float]) -> float:
+    """Two-sided exact sign test of "A ahead as often as B": ``scipy.stats.binomtest`` on the
+    non-zero differences (ties dropped, the usual convention); nan with none."""
+    x = np.asarray(diffs, dtype=float)
+    x = x[np.isfinite(x) & (x != 0)]
+    if x.size == 0:
+        return math.nan
+    return float(_st.binomtest(int((x > 0).sum()), int(x.size), 0.5).pvalue)
+
+
+def t_test_p(diffs: Sequence[float]) -> float:
+    """Two-sided paired t-test p of mean(A − B) = 0 (``scipy.stats.ttest_1samp``); nan with
+    fewer than 2 pairs. Identical differences: 0 if non-zero (no spread, no doubt), 1 if all 0."""
+    x = np.asarray(diffs, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size < 2:
+        return math.nan
+    if np.all(x == x[0]):
+        return 0.0 if x[0] != 0 else 1.0
+    with warnings.catch_warnings():  # nearly identical values: scipy warns, the p is still right
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(_st.ttest_1samp(x, 0.0).pvalue)
+
+
+def verdict(
+    s: stats.Summary,
+    a: str,
+    b: str,
+    t_p: float,
+    min_n: int = stats.MIN_SEEDS_FOR_BEST,
+) -> str:
+    """ "A better" / "B better" when the interval of A − B excludes 0 and the paired t-test's
+    ``t_p`` < ``ALPHA``, else "tied"; "tied (n<3)" with fewer than ``min_n`` pairs."""
     if s.n < min_n:
         return f"tied (n<{min_n})"
+    if not t_p < ALPHA:
+        return "tied"
     if s.ci_low > 0:
         return f"{a} better"
     if s.ci_high < 0:
@@ -70,6 +123,7 @@ def paired_table(envs: dict[str, Any], pairs: Sequence[tuple[str, str]]) -> list
                 seeds = sorted(set(va) & set(vb), key=str)
                 diffs = [va[s] - vb[s] for s in seeds]
                 s = stats.summarize(diffs)
+                t_p = t_test_p(diffs)
                 rows.append(
                     {
                         "stage": row["stage"],
@@ -77,7 +131,9 @@ def paired_table(envs: dict[str, Any], pairs: Sequence[tuple[str, str]]) -> list
                         "seeds": seeds,
                         "diff": s.to_dict(),
                         "a_ahead": sum(d > 0 for d in diffs),
-                        "verdict": verdict(s, a, b),
+                        "sign_test_p": sign_test_p(diffs),
+                        "t_test_p": t_p,
+                        "verdict": verdict(s, a, b, t_p),
                     }
                 )
             out.append({"a": a, "b": b, "env": env, "stages": rows})
@@ -94,9 +150,13 @@ def markdown(table: list[dict[str, Any]], ci_text: str) -> list[str]:
         "*A − B of the per-seed stage means, over the seeds both groups cover in the stage. Runs "
         "with the same seed share their initial states, warm-up actions and evaluation start "
         "states, so the per-seed difference removes the spread between seeds. Mean difference "
-        f"[95 % CI] ({ci_text}); > 0: A is ahead. A verdict needs the interval to exclude 0 and "
-        f"at least {stats.MIN_SEEDS_FOR_BEST} paired seeds; it says the interval excludes 0, "
-        "not that the difference matters: weigh it against Table 1's stage means.*",
+        f"[95 % CI] ({ci_text}); > 0: A is ahead. p: two-sided exact sign test "
+        "(scipy.stats.binomtest; it cannot go below 0.0625 with 5 pairs) and paired t-test "
+        "(scipy.stats.ttest_1samp) of no difference. A verdict needs at least "
+        f"{stats.MIN_SEEDS_FOR_BEST} paired seeds, the interval to exclude 0 and the t-test "
+        f"p < {ALPHA:g} (the percentile bootstrap alone is too narrow with few seeds); it says "
+        "the difference is unlikely to be 0, not that it matters: weigh it against Table 1's "
+        "stage means.*",
         "",
     ]
     for p in table:
@@ -118,14 +178,22 @@ def markdown(table: list[dict[str, Any]], ci_text: str) -> list[str]:
         lines += [f"**{p['a']} − {p['b']}, {p['env']}**", ""]
         lines += [
             f"| stage | {p['a']} − {p['b']} [95 % CI] | paired seeds | {p['a']} ahead in | "
-            "verdict |",
-            "|---|---|---|---|---|",
+            "sign test p | t-test p | verdict |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r in p["stages"]:
             d = r["diff"]
             cell = "—" if d["n"] == 0 else f"{d['mean']:+.1f} {_ci(d, '+.1f')}"
             lines.append(
-                f"| {r['label']} | {cell} | {d['n']} | {r['a_ahead']}/{d['n']} | {r['verdict']} |"
+                f"| {r['label']} | {cell} | {d['n']} | {r['a_ahead']}/{d['n']} | "
+                f"{_p(r.get('sign_test_p'))} | {_p(r.get('t_test_p'))} | {r['verdict']} |"
             )
         lines.append("")
     return lines
+
+
+def _p(v: float | None) -> str:
+    """A p-value cell: 3 significant digits, "<0.001" below that, "—" when undefined."""
+    if v is None or not math.isfinite(v):
+        return "—"
+    return "<0.001" if v < 0.001 else f"{v:.3g}"
