@@ -4,10 +4,12 @@ Reads the ``report.json`` that ``stqe report`` wrote (final return per group: me
 95 % bootstrap interval, per seed) and compares each group with its env's target. Writes
 ``OUT.json`` and ``OUT.md`` (atomically). A target is met when the mean over the finished seeds
 reaches it; the table also says whether the interval's lower bound does, and how many seeds
-finished. Groups with unfinished seeds are marked "incomplete", never "met".
+finished. Groups with unfinished seeds are marked "incomplete", never "met"; so are groups with
+fewer runs than ``--seeds`` (the benchmark's planned seeds per group: a sweep in progress has
+not created the run directories of the seeds it has not started, which the report cannot see).
 
     stqe report benchmarks/runs/discrete --out benchmarks/results/discrete
-    python benchmarks/targets.py benchmarks/results/discrete/report.json \\
+    python benchmarks/targets.py benchmarks/results/discrete/report.json --seeds 3 \\
         --target CartPole-v1=475 --target Acrobot-v1=-100 --out benchmarks/results/discrete_targets
 
 Without ``--target`` an env's target is its Gymnasium ``reward_threshold`` (as in the report's
@@ -27,13 +29,17 @@ from typing import Any
 from stqe.experiments.report import env_thresholds, parse_thresholds
 
 
-def check(report: dict[str, Any], targets: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (algo, env) of the report's final-return table."""
+def check(
+    report: dict[str, Any], targets: dict[str, dict[str, Any]], seeds: int = 0
+) -> list[dict[str, Any]]:
+    """One row per (algo, env) of the report's final-return table; ``seeds``: planned runs per
+    group (0: the runs the report has)."""
     rows = []
     for g in report["final_return"]:
         t = targets[g["env"]]
         finished = g["n"]
-        complete = finished == g["n_runs"] and finished > 0
+        runs = max(g["n_runs"], seeds)
+        complete = finished == runs and finished > 0
         mean = g["mean"] if finished else math.nan
         rows.append(
             {
@@ -42,7 +48,7 @@ def check(report: dict[str, Any], targets: dict[str, dict[str, Any]]) -> list[di
                 "target": t["value"],
                 "target_source": t["source"],
                 "finished": finished,
-                "runs": g["n_runs"],
+                "runs": runs,
                 "mean": mean,
                 "ci_low": g["ci_low"],
                 "ci_high": g["ci_high"],
@@ -98,14 +104,24 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("report", type=Path, help="a report.json written by `stqe report`")
     p.add_argument("--target", action="append", metavar="ENV=RETURN", help="repeatable")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=0,
+        help="planned seeds per (algo, env): fewer runs in the report read as incomplete "
+        "(default 0: the runs the report has)",
+    )
     p.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
     args = p.parse_args()
     report = json.loads(args.report.read_text())
     envs = sorted({g["env"] for g in report["final_return"]})
     targets = env_thresholds(envs, parse_thresholds(args.target))
-    rows = check(report, targets)
+    if args.seeds < 0:
+        p.error(f"--seeds must be 0 or more, got {args.seeds}")
+    rows = check(report, targets, args.seeds)
     command = " ".join(
         ["python benchmarks/targets.py", str(args.report)]
+        + ([f"--seeds {args.seeds}"] if args.seeds else [])
         + [f"--target {t}" for t in args.target or []]
         + ["--out", str(args.out)]
     )

@@ -47,3 +47,16 @@ def test_met_incomplete_and_one_seed_without_an_interval() -> None:
     assert "| aqe | CartPole-v1 | 475 (given) | 1/2 | 500.0 (n<2) | 500.0 | incomplete | no |" in md
     assert "| stqe | CartPole-v1 | 475 (given) | 1/1 | 490.0 (n<2) | 490.0 | yes | no |" in md
     assert "| redq | CartPole-v1 | 475 (given) | 0/3 | — |  | incomplete | no |" in md
+
+
+def test_planned_seeds_not_yet_started_read_as_incomplete() -> None:
+    """Two of three planned seeds finished and at the target: not met until the third runs."""
+    report = {"final_return": [_group("aqe", [500.0, 500.0], 2, (500.0, 500.0))]}
+    goal = {"CartPole-v1": {"value": 475.0, "source": "given"}}
+    (row,) = targets.check(report, goal, seeds=3)
+    assert (row["met"], row["ci_low_met"], row["complete"], row["runs"]) == (False, False, False, 3)
+    (row,) = targets.check(report, goal)  # without --seeds: the runs the report has
+    assert (row["met"], row["complete"], row["runs"]) == (True, True, 2)
+    assert "| aqe | CartPole-v1 | 475 (given) | 2/3 |" in targets.markdown(
+        targets.check(report, goal, seeds=3), "cmd"
+    )
