@@ -427,14 +427,14 @@ def test_paired_differences_by_stage(sweep: Path, tmp_path: Path) -> None:
     # = 0.478
     assert row["t_test_p"] == pytest.approx(1 - 0.8660254 / math.sqrt(2 + 0.75), rel=1e-6)
     assert row["sign_test_p"] == pytest.approx(1.0)  # 2 of 3 ahead: as likely as not
-    assert pairs.sign_test_p([1.0, 2.0, 0.0, 3.0, 4.0]) == pytest.approx(0.125)  # tie dropped
-    assert math.isnan(pairs.sign_test_p([0.0, 0.0])) and math.isnan(pairs.t_test_p([1.0]))
-    assert pairs.t_test_p([0.0, 0.0, 0.0]) == 1.0
+    assert stats.sign_test_p([1.0, 2.0, 0.0, 3.0, 4.0]) == pytest.approx(0.125)  # tie dropped
+    assert math.isnan(stats.sign_test_p([0.0, 0.0])) and math.isnan(stats.t_test_p([1.0]))
+    assert stats.t_test_p([0.0, 0.0, 0.0]) == 1.0
 
     # the bootstrap interval alone is too narrow with few pairs: 0.2, 0.3, 0.4, 0.6, 1.5 has a
     # percentile interval above 0 but a paired t-test p = 0.063 (t = 2.558 on 4 df) -> tied
     loose = stats.summarize([0.2, 0.3, 0.4, 0.6, 1.5])
-    t_p = pairs.t_test_p([0.2, 0.3, 0.4, 0.6, 1.5])
+    t_p = stats.t_test_p([0.2, 0.3, 0.4, 0.6, 1.5])
     assert loose.ci_low > 0 and t_p == pytest.approx(0.06274, abs=1e-4)
     assert pairs.verdict(loose, "x", "y", t_p) == "tied"
     assert pairs.verdict(loose, "x", "y", 0.01) == "x better"

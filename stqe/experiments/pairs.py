@@ -7,9 +7,7 @@ widens the two separate intervals of Table 1, and answers "is A better than B at
 more sharply. Per stage: the mean of the per-seed differences with its 95 % percentile bootstrap
 interval (the same estimator as Table 1, ``stats.summarize``), the number of paired seeds, in
 how many of them A is ahead, and two small-sample tests of "no difference": the exact two-sided
-sign test (``scipy.stats.binomtest`` on the signs of the non-zero differences) and the two-sided
-paired t-test (``scipy.stats.ttest_1samp`` of the differences against 0; exact for normal
-differences).
+sign test and the two-sided paired t-test (``stats.sign_test_p``, ``stats.t_test_p``).
 
 A verdict needs at least ``stats.MIN_SEEDS_FOR_BEST`` pairs, a bootstrap interval that excludes 0
 *and* a paired t-test p below ``ALPHA``. The second condition is there because the percentile
@@ -27,12 +25,8 @@ Reads only the stage table (``report.stage_table``) built from run directories.
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 from typing import Any
-
-import numpy as np
-from scipy import stats as _st
 
 from stqe.errors import StqeError
 from stqe.experiments import stats
@@ -56,30 +50,6 @@ def parse_pairs(values: Sequence[str] | None) -> list[tuple[str, str]]:
 
 #: Two-sided level of the paired t-test a verdict needs (see the module docstring).
 ALPHA = 0.05
-
-
-def sign_test_p(diffs: Sequence[float]) -> float:
-    """Two-sided exact sign test of "A ahead as often as B": ``scipy.stats.binomtest`` on the
-    non-zero differences (ties dropped, the usual convention); nan with none."""
-    x = np.asarray(diffs, dtype=float)
-    x = x[np.isfinite(x) & (x != 0)]
-    if x.size == 0:
-        return math.nan
-    return float(_st.binomtest(int((x > 0).sum()), int(x.size), 0.5).pvalue)
-
-
-def t_test_p(diffs: Sequence[float]) -> float:
-    """Two-sided paired t-test p of mean(A − B) = 0 (``scipy.stats.ttest_1samp``); nan with
-    fewer than 2 pairs. Identical differences: 0 if non-zero (no spread, no doubt), 1 if all 0."""
-    x = np.asarray(diffs, dtype=float)
-    x = x[np.isfinite(x)]
-    if x.size < 2:
-        return math.nan
-    if np.all(x == x[0]):
-        return 0.0 if x[0] != 0 else 1.0
-    with warnings.catch_warnings():  # nearly identical values: scipy warns, the p is still right
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return float(_st.ttest_1samp(x, 0.0).pvalue)
 
 
 def verdict(
@@ -123,7 +93,7 @@ def paired_table(envs: dict[str, Any], pairs: Sequence[tuple[str, str]]) -> list
                 seeds = sorted(set(va) & set(vb), key=str)
                 diffs = [va[s] - vb[s] for s in seeds]
                 s = stats.summarize(diffs)
-                t_p = t_test_p(diffs)
+                t_p = stats.t_test_p(diffs)
                 rows.append(
                     {
                         "stage": row["stage"],
@@ -131,7 +101,7 @@ def paired_table(envs: dict[str, Any], pairs: Sequence[tuple[str, str]]) -> list
                         "seeds": seeds,
                         "diff": s.to_dict(),
                         "a_ahead": sum(d > 0 for d in diffs),
-                        "sign_test_p": sign_test_p(diffs),
+                        "sign_test_p": stats.sign_test_p(diffs),
                         "t_test_p": t_p,
                         "verdict": verdict(s, a, b, t_p),
                     }
@@ -186,7 +156,7 @@ def markdown(table: list[dict[str, Any]], ci_text: str) -> list[str]:
             cell = "—" if d["n"] == 0 else f"{d['mean']:+.1f} {_ci(d, '+.1f')}"
             lines.append(
                 f"| {r['label']} | {cell} | {d['n']} | {r['a_ahead']}/{d['n']} | "
-                f"{_p(r.get('sign_test_p'))} | {_p(r.get('t_test_p'))} | {r['verdict']} |"
+                f"{_p(r['sign_test_p'])} | {_p(r['t_test_p'])} | {r['verdict']} |"
             )
         lines.append("")
     return lines

@@ -1,4 +1,5 @@
-"""Statistics for reports: bootstrap confidence intervals, IQM, stage binning, profiles.
+"""Statistics for reports: bootstrap confidence intervals, IQM, paired tests, stage binning,
+profiles.
 
 Pure functions on numpy arrays; the resampling is :func:`scipy.stats.bootstrap` (percentile
 method, seeded), the IQM is :func:`scipy.stats.trim_mean` with 25 % cut from each end.
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -103,6 +105,30 @@ def summarize(values: Any, *, seed: int = SEED) -> Summary:
     lo, hi = bootstrap_ci(x, seed=seed)
     mean = float(x.mean()) if x.size else math.nan
     return Summary(int(x.size), mean, lo, hi, iqm(x), [float(v) for v in x])
+
+
+# ------------------------------------------------------------------- paired differences
+def sign_test_p(diffs: Sequence[float]) -> float:
+    """Two-sided exact sign test of "A ahead as often as B": ``scipy.stats.binomtest`` on the
+    non-zero differences (ties dropped, the usual convention); nan with none."""
+    x = _finite(diffs)
+    x = x[x != 0]
+    if x.size == 0:
+        return math.nan
+    return float(_st.binomtest(int((x > 0).sum()), int(x.size), 0.5).pvalue)
+
+
+def t_test_p(diffs: Sequence[float]) -> float:
+    """Two-sided paired t-test p of mean(A − B) = 0 (``scipy.stats.ttest_1samp``); nan with
+    fewer than 2 pairs. Identical differences: 0 if non-zero (no spread, no doubt), 1 if all 0."""
+    x = _finite(diffs)
+    if x.size < 2:
+        return math.nan
+    if np.all(x == x[0]):
+        return 0.0 if x[0] != 0 else 1.0
+    with warnings.catch_warnings():  # nearly identical values: scipy warns, the p is still right
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(_st.ttest_1samp(x, 0.0).pvalue)
 
 
 # ------------------------------------------------------------------------------ stage binning
