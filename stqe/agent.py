@@ -84,7 +84,7 @@ class Agent:
             self.calibrator = DropCalibrator(
                 res.knob_init, res.knob_max, res.knob_scale, k.calib_lr, k.calib_ema, self._set_drop
             )
-            self.tracker = ReturnTracker(o.gamma, k.calib_include_warmup)
+            self.tracker = ReturnTracker(o.gamma, k.calib_include_warmup, k.calib_mc_cutoff)
             self.schedule = Schedule(k.calib_interval, k.calib_interval_unit, k.calib_start)
 
     def _networks(self, obs_dim: int, act_dim: int) -> tuple[Any, Any]:

@@ -27,10 +27,12 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
 
 @dataclass
 class Episode:
-    """A finished training episode: its first global transition number and MC returns."""
+    """A finished training episode: its first global transition number, the MC returns of the
+    steps it contributes (all, or the first ``cutoff``) and how many steps it took."""
 
     start: int  # global transition count of its first step (buffer index = start % capacity)
     returns: np.ndarray
+    length: int  # env steps the episode took (≥ len(returns))
 
 
 class ReturnTracker:
@@ -38,11 +40,13 @@ class ReturnTracker:
 
     References are global transition numbers; ``indices`` maps them into the replay ring, so
     buffer wrap-around is handled. Episodes that began in the uniform-random warm-up are skipped
-    unless ``include_warmup``.
+    unless ``include_warmup``. ``cutoff`` > 0 keeps only the first ``cutoff`` pairs of each
+    episode (REDQ's ``n_mc_cutoff``, §5/§6: late pairs of a time-limited episode have truncated
+    returns); their returns are still summed over the whole episode. 0 keeps every pair (ACC).
     """
 
-    def __init__(self, gamma: float, include_warmup: bool = False) -> None:
-        self.gamma, self.include_warmup = gamma, include_warmup
+    def __init__(self, gamma: float, include_warmup: bool = False, cutoff: int = 0) -> None:
+        self.gamma, self.include_warmup, self.cutoff = gamma, include_warmup, cutoff
         self.episodes: deque[Episode] = deque()
         self._rewards: list[float] = []
         self._start: int | None = None
@@ -60,12 +64,19 @@ class ReturnTracker:
         """Close the running episode (terminal or time-limit cut) and store its returns."""
         if self._start is not None and (self.include_warmup or not self._start_in_warmup):
             rets = discounted_returns(np.asarray(self._rewards), self.gamma)
-            self.episodes.append(Episode(self._start, rets))
+            used = rets[: self.cutoff] if self.cutoff > 0 else rets
+            self.episodes.append(Episode(self._start, used, len(rets)))
         self._rewards, self._start = [], None
 
     @property
     def num_pairs(self) -> int:
+        """Pairs a calibration would use now (before the ring check)."""
         return sum(len(e.returns) for e in self.episodes)
+
+    @property
+    def num_steps(self) -> int:
+        """Env steps the tracked episodes took (= ``num_pairs`` without a cutoff)."""
+        return sum(e.length for e in self.episodes)
 
     def pairs(self, capacity: int) -> tuple[np.ndarray, np.ndarray]:
         """Ring-buffer indices of the tracked pairs and their MC returns (oldest first).
@@ -81,15 +92,16 @@ class ReturnTracker:
         return glob[keep] % capacity, returns[keep]
 
     def prune(self, window: int, newest: int, capacity: int) -> None:
-        """Drop whole episodes, oldest first, until at most ``window`` pairs remain; also drop
-        any episode whose transitions the ring has overwritten (``newest`` = buffer total)."""
-        n = self.num_pairs
+        """Drop whole episodes, oldest first, until they span at most ``window`` env steps (=
+        pairs without a cutoff); also drop any episode whose transitions the ring has
+        overwritten (``newest`` = buffer total)."""
+        n = self.num_steps
         while self.episodes and (n > window or newest - self.episodes[0].start > capacity):
-            n -= len(self.episodes.popleft().returns)
+            n -= self.episodes.popleft().length
 
     def state_dict(self) -> dict[str, Any]:
         return {
-            "episodes": [(e.start, e.returns.copy()) for e in self.episodes],
+            "episodes": [(e.start, e.returns.copy(), e.length) for e in self.episodes],
             "rewards": list(self._rewards),
             "start": self._start,
             "start_in_warmup": self._start_in_warmup,
@@ -97,10 +109,14 @@ class ReturnTracker:
         }
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
-        self.episodes = deque(Episode(a, np.asarray(b)) for a, b in s["episodes"])
+        # checkpoints before the cutoff option stored (start, returns): length = len(returns)
+        self.episodes = deque(
+            Episode(e[0], np.asarray(e[1]), int(e[2]) if len(e) > 2 else len(e[1]))
+            for e in s["episodes"]
+        )
         self._rewards, self._start = list(s["rewards"]), s["start"]
         self._start_in_warmup = s["start_in_warmup"]
-        ends = [e.start + len(e.returns) for e in self.episodes]
+        ends = [e.start + e.length for e in self.episodes]
         if self._start is not None:
             ends.append(self._start + len(self._rewards))
         self._newest = int(s.get("newest", max(ends, default=0)))

@@ -89,8 +89,13 @@ class CalibratorConfig:
     calib_start: int = _f(0, "no calibration before this env step (the warm-up always excluded)")
     calib_window: int = _f(
         5000,
-        "after each calibration keep at most this many recent pairs "
-        "(whole episodes, oldest dropped first)",
+        "after each calibration keep the most recent episodes, at most this many env steps of "
+        "them (whole episodes, oldest dropped first)",
+    )
+    calib_mc_cutoff: int = _f(
+        0,
+        "use only the first c state-action pairs of each episode for the bias (REDQ: 350 of "
+        "1000 steps), so time-limit cuts barely bias the MC returns; 0: every pair (ACC)",
     )
     calib_q_estimator: str = _f(
         "all",
@@ -397,6 +402,10 @@ def resolve(cfg: Config, act_dim: int, discrete: bool = False) -> Resolved:
             raise StqeError(f"calib_max {knob_max} would drop all {pooled} target values")
         if k.calib_window < 1 or k.calib_interval < 0 or k.calib_lr < 0:
             raise StqeError("calib_window must be >= 1, calib_interval and calib_lr >= 0")
+        if k.calib_mc_cutoff < 0:
+            raise StqeError(
+                f"calib_mc_cutoff must be >= 0 (0 uses every step), got {k.calib_mc_cutoff}"
+            )
         if not 0.0 < k.calib_ema <= 1.0:
             raise StqeError(f"calib_ema must lie in (0, 1], got {k.calib_ema}")
         if k.calib_window >= o.buffer_size:

@@ -163,6 +163,11 @@ CONFIG_CASES: dict[str, tuple[str, dict[str, Any], str]] = {
     ),
     "int list": ("sac", {"actor_hidden": 64}, r"^actor_hidden must be a list of integers"),
     "choices": ("sac", {"rule": "median"}, r"^rule must be one of min_of_subset, mean_of_lowest"),
+    "negative mc cutoff": (
+        "stqe",
+        {"calib_mc_cutoff": -1},
+        r"^calib_mc_cutoff must be >= 0 \(0 uses every step\), got -1$",
+    ),
 }
 
 
@@ -210,6 +215,10 @@ CLI_CASES: dict[str, tuple[list[str], str]] = {
     "lr inf": (["--lr=inf"], r"lr must be a finite number, got inf"),
     "tau -inf": (["--tau=-inf"], r"tau must be a finite number, got -inf"),
     "gamma inf": (["--gamma", "inf"], r"gamma must be a finite number"),
+    "negative mc cutoff": (
+        ["--algo", "stqe", "--calib-mc-cutoff=-5"],
+        r"calib_mc_cutoff must be >= 0 \(0 uses every step\), got -5$",
+    ),
 }
 
 

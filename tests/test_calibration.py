@@ -247,6 +247,59 @@ def test_tracker_state_roundtrip() -> None:
     np.testing.assert_array_equal(other.episodes[-1].returns, tr.episodes[-1].returns)
 
 
+def test_cutoff_keeps_the_first_pairs_with_whole_episode_returns() -> None:
+    """REDQ-style cutoff: the first c pairs of each episode, their G_t summed to the episode's
+    end (not to the cutoff); shorter episodes keep all their pairs."""
+    tr = ReturnTracker(0.9, cutoff=3)
+    _feed(tr, [5, 2, 4], warmup=0)  # t 0..4, 5..6, 7..10; reward r_t = t
+    whole = [
+        discounted_returns(np.arange(a, b, dtype=float), 0.9) for a, b in [(0, 5), (5, 7), (7, 11)]
+    ]
+    assert [e.start for e in tr.episodes] == [0, 5, 7]
+    assert [e.length for e in tr.episodes] == [5, 2, 4]
+    for e, w in zip(tr.episodes, whole, strict=True):
+        np.testing.assert_allclose(e.returns, w[:3])
+    idx, ret = tr.pairs(capacity=100)
+    assert idx.tolist() == [0, 1, 2, 5, 6, 7, 8, 9]
+    np.testing.assert_allclose(ret, np.concatenate([w[:3] for w in whole]))
+    assert tr.num_pairs == 8 and tr.num_steps == 11
+    # the window counts env steps, so a cutoff never reaches further back in time
+    tr.prune(window=6, newest=11, capacity=100)
+    assert [e.start for e in tr.episodes] == [5, 7]
+
+
+@pytest.mark.parametrize("cutoff", [0, 5, 50])
+def test_cutoff_at_least_the_episode_length_changes_nothing(cutoff: int) -> None:
+    ref, tr = ReturnTracker(0.95), ReturnTracker(0.95, cutoff=cutoff)
+    for x in (ref, tr):
+        _feed(x, [5, 3, 4], warmup=0)
+        x.prune(window=8, newest=12, capacity=100)
+    for a, b in zip(ref.pairs(100), tr.pairs(100), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_tracker_state_roundtrip_with_cutoff_and_old_format() -> None:
+    tr = ReturnTracker(0.9, cutoff=2)
+    _feed(tr, [3, 4], warmup=0)
+    other = ReturnTracker(0.9, cutoff=2)
+    other.load_state_dict(tr.state_dict())
+    assert [e.length for e in other.episodes] == [3, 4]
+    for a, b in zip(tr.pairs(10), other.pairs(10), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # a checkpoint written before the cutoff option: (start, returns) pairs
+    old = ReturnTracker(0.9)
+    _feed(old, [3, 4], warmup=0)
+    state = old.state_dict()
+    state["episodes"] = [(a, b) for a, b, _ in state["episodes"]]
+    state.pop("newest")
+    back = ReturnTracker(0.9)
+    back.load_state_dict(state)
+    assert [e.length for e in back.episodes] == [3, 4] and back.num_steps == 7
+    back.observe(7, 1.0, False)  # the next transition continues at 7
+    back.end_episode()
+    assert back.episodes[-1].start == 7
+
+
 # -------------------------------------------------------------------------------- schedule
 def test_schedule_grad_steps() -> None:
     s = Schedule(100, "grad_steps", start=0)
@@ -486,6 +539,35 @@ def test_calibration_skips_pairs_the_ring_overwrote(tmp_path: Path) -> None:
     assert rec["env_step"] == 600
     # episodes 200..399 and 400..599 are tracked, but the ring holds only 300..599
     assert rec["pairs"] == 300
+
+
+def test_training_with_mc_cutoff_uses_the_first_pairs_of_each_episode(tmp_path: Path) -> None:
+    """Pendulum's 200-step episodes with calib_mc_cutoff=50: each calibration reads 50 pairs
+    per tracked episode, and R̄ is the mean of whole-episode returns at those steps."""
+    threads = torch.get_num_threads()
+    model = STQE(
+        "Pendulum-v1",
+        run_dir=tmp_path / "run",
+        **{**SMALL, "utd": 1, "eval_every": 10_000, "probe_episodes": 0},
+        calib_interval=200,
+        calib_interval_unit="env_steps",
+        calib_window=400,
+        calib_mc_cutoff=50,
+        buffer_size=2000,
+    )
+    model.learn(800)
+    model.trainer.finish()
+    torch.set_num_threads(threads)
+    rows = _read(tmp_path / "run" / "calibration.csv")[1]
+    assert [r["env_step"] for r in rows] == [400, 600, 800]
+    assert [r["pairs"] for r in rows] == [50, 100, 150]  # episodes 200–399; + 400–599; + 600–799
+    tr = model.agent.tracker
+    assert [e.length for e in tr.episodes] == [200, 200]  # pruned to the 400-step window
+    replay = model.trainer.replay
+    rewards = replay.rew[600:800].cpu().numpy().astype(float).ravel()
+    np.testing.assert_allclose(
+        tr.episodes[-1].returns, discounted_returns(rewards, 0.99)[:50], rtol=1e-5
+    )
 
 
 # ------------------------------------------------------------------ degenerate equivalence
