@@ -475,6 +475,31 @@ def test_killed_run_resumes_and_a_stopped_sweep_continues_exactly(
     _assert_same_logs(reference, run)
 
 
+def test_interrupted_run_without_its_checkpoint_is_said_to_start_again(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """status.json says interrupted at step 100, but checkpoint.pt is gone (a fresh clone: the
+    checkpoints are not in git): dry-run and the sweep say it starts again from 0, and it does."""
+    out = tmp_path / "sweep"
+    argv = ["--algos", "sac", "--seeds", "0", "--out", str(out), "--jobs", "1"]
+    argv += ["--no-tensorboard", *flags()]
+    assert main(argv) == 0
+    run = out / "sac/Pendulum-v1/s0"
+    st = json.loads((run / "status.json").read_text())
+    st.update(status="interrupted", env_step=100, checkpoint_step=100, reason="stopped")
+    (run / "status.json").write_text(json.dumps(st))
+    for name in ("checkpoint.pt", "model.pt"):
+        (run / name).unlink(missing_ok=True)
+    capsys.readouterr()
+    assert main([*argv, "--dry-run"]) == 0
+    said = "interrupted at env step 100, but its checkpoint.pt is missing"
+    assert said in capsys.readouterr().out
+    assert main(argv) == 0
+    assert f"sac/Pendulum-v1/s0 {said}" in capsys.readouterr().err
+    row = _rows(out)["sac/Pendulum-v1/s0"]
+    assert (row["status"], row["action"], row["env_step"]) == ("finished", "restarted", 200), row
+
+
 # ============================================================================ 4. a failing run
 BROKEN_ENV = """
 from gymnasium.envs.classic_control.pendulum import PendulumEnv

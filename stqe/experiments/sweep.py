@@ -156,6 +156,12 @@ class Sweep:
                     s.reason = (
                         f"running in another process (pid {st.get('pid')} on {st.get('host')})"
                     )
+                elif s.status == "interrupted" and s.env_step > 0 and _lost_checkpoint(path):
+                    s.reason = (
+                        f"interrupted at env step {s.env_step}, but its checkpoint.pt is missing "
+                        "(checkpoints are not in git: a fresh clone has none), so it starts "
+                        "again from step 0"
+                    )
             states.append(s)
         self.states = states
         return states
@@ -209,6 +215,11 @@ class Sweep:
                 f"busy, {len(todo)} to run ({where}) -> {self.out}",
                 file=sys.stderr,
             )
+            for i in todo:
+                if "checkpoint.pt is missing" in states[i].reason:
+                    print(
+                        f"stqe sweep: {states[i].spec.run_dir} {states[i].reason}", file=sys.stderr
+                    )
             if todo:
                 stopped = self._execute(todo)
         finally:
@@ -567,6 +578,13 @@ def command_line(args: argparse.Namespace) -> str:
         else:
             parts += [flag, "none" if value is None else str(value)]
     return shlex.join(parts)
+
+
+def _lost_checkpoint(run_dir: Path) -> bool:
+    """An interrupted run directory without its checkpoint (imports torch only when asked)."""
+    from stqe.checkpoint import CHECKPOINT_FILE
+
+    return not (run_dir / CHECKPOINT_FILE).is_file()
 
 
 def run_cli(args: argparse.Namespace) -> int:
