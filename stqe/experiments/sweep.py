@@ -80,6 +80,7 @@ class RunState:
     wall_s: float | None = None
     reported: bool = False  # a result of this invocation arrived
     seen_step: int | None = None  # env_step when first seen running (for steps/s)
+    lost_checkpoint: bool = False  # interrupted, but its checkpoint.pt is gone
     worker: str = ""  # the process that ran it in this invocation (host, pid; Ray task, node)
 
     def row(self) -> dict[str, Any]:
@@ -157,6 +158,7 @@ class Sweep:
                         f"running in another process (pid {st.get('pid')} on {st.get('host')})"
                     )
                 elif s.status == "interrupted" and s.env_step > 0 and _lost_checkpoint(path):
+                    s.lost_checkpoint = True
                     s.reason = (
                         f"interrupted at env step {s.env_step}, but its checkpoint.pt is missing "
                         "(checkpoints are not in git: a fresh clone has none), so it starts "
@@ -216,7 +218,7 @@ class Sweep:
                 file=sys.stderr,
             )
             for i in todo:
-                if "checkpoint.pt is missing" in states[i].reason:
+                if states[i].lost_checkpoint:
                     print(
                         f"stqe sweep: {states[i].spec.run_dir} {states[i].reason}", file=sys.stderr
                     )
