@@ -31,7 +31,21 @@ BACKENDS = ("local", "ray")
 #: Config fields a sweep sets itself from its grid (``envs``, ``seeds``), never by override.
 GRID_FIELDS = {"env": "envs", "seed": "seeds"}
 #: Top-level keys of a TOML sweep file.
-TOML_KEYS = ("out", "envs", "seeds", "algos", "variants", "overrides", "jobs", "backend", "address")
+TOML_KEYS = (
+    "out",
+    "envs",
+    "seeds",
+    "algos",
+    "variants",
+    "overrides",
+    "jobs",
+    "backend",
+    "address",
+    "phases",
+    "reuse",
+)
+#: Keys of one ``[[phases]]`` table.
+PHASE_KEYS = ("envs", "seeds")
 _LABEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 
 
@@ -66,6 +80,45 @@ class SweepSpec:
     backend: str = "local"
     address: str | None = None  # ray only: None/"local" starts a runtime, "auto" or HOST:PORT
     source: str = "flags"  # the TOML file, or "flags"
+    phases: list[Phase] = field(default_factory=list)  # the order of the grid's parts
+    reuse: list[Path] = field(default_factory=list)  # other sweep dirs whose finished runs count
+
+    def phase_of(self, run: RunSpec) -> int:
+        """The index of the first phase that holds ``run`` (``len(phases)`` for none): the
+        sweep hands out phase 0's runs first, then phase 1's, ..."""
+        for k, phase in enumerate(self.phases):
+            if phase.holds(run):
+                return k
+        return len(self.phases)
+
+
+@dataclass(frozen=True)
+class Phase:
+    """A part of the grid (``[[phases]]`` of a TOML file): its envs and seeds (None: all)."""
+
+    envs: frozenset[str] | None = None
+    seeds: frozenset[int] | None = None
+
+    def holds(self, run: RunSpec) -> bool:
+        return (self.envs is None or run.env in self.envs) and (
+            self.seeds is None or run.seed in self.seeds
+        )
+
+    def describe(self) -> str:
+        envs = "every env" if self.envs is None else ", ".join(sorted(self.envs))
+        seeds = "every seed" if self.seeds is None else _seed_text(sorted(self.seeds))
+        return f"{envs}; seeds {seeds}"
+
+
+def _seed_text(seeds: list[int]) -> str:
+    """``[0, 1, 2, 5]`` → ``"0-2,5"``."""
+    runs: list[list[int]] = []
+    for s in seeds:
+        if runs and runs[-1][1] == s - 1:
+            runs[-1][1] = s
+        else:
+            runs.append([s, s])
+    return ",".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 
 def sanitize(name: str) -> str:
@@ -354,7 +407,9 @@ def load_toml(
     if not isinstance(overrides, dict):
         raise StqeError(f"{where}: [overrides] must be a table of config fields")
     out_dir = out if out is not None else data.get("out", f"sweeps/{path.stem}")
-    return build(
+    phases = _toml_phases(data, where)
+    reuse = _toml_reuse(data, where)
+    spec = build(
         entries,
         [env_list] if isinstance(env_list, str) else env_list,
         seeds if seeds is not None else data.get("seeds", "0"),
@@ -366,6 +421,55 @@ def load_toml(
         address=address if address is not None else file_address,
         source=where,
     )
+    spec.phases, spec.reuse = phases, reuse
+    if any(r.resolve() == spec.out.resolve() for r in reuse):
+        raise StqeError(f"{where}: `reuse` lists the sweep's own `out` '{spec.out}'")
+    return spec
+
+
+def _toml_phases(data: dict[str, Any], where: str) -> list[Phase]:
+    """``[[phases]]``: parts of the grid run one after the other (docs/sweep.md, Order)."""
+    tables = data.get("phases", [])
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise StqeError(f"{where}: `phases` must be [[phases]] tables with `envs` and/or `seeds`")
+    grid_envs = data.get("envs")
+    phases = []
+    for k, table in enumerate(tables):
+        at = f"{where} [[phases]] #{k + 1}"
+        unknown = [key for key in table if key not in PHASE_KEYS]
+        if unknown or not table:
+            raise StqeError(
+                f"{at}: {'unknown key ' + repr(unknown[0]) if unknown else 'empty table'}; a "
+                f"phase names {' and/or '.join(PHASE_KEYS)}"
+            )
+        envs = None
+        if "envs" in table:
+            envs = frozenset(_str_list(table["envs"], "envs", at))
+            if isinstance(grid_envs, list):
+                extra = sorted(envs - set(grid_envs))
+                if extra:
+                    raise StqeError(f"{at}: env '{extra[0]}' is not in the file's `envs`")
+        seeds = frozenset(parse_seeds(table["seeds"], f"{at}: seeds")) if "seeds" in table else None
+        phases.append(Phase(envs, seeds))
+    return phases
+
+
+def _toml_reuse(data: dict[str, Any], where: str) -> list[Path]:
+    """``reuse``: other sweep directories whose finished runs of the same config count as
+    this sweep's (they are skipped, not run again)."""
+    value = data.get("reuse", [])
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise StqeError(f"{where}: `reuse` must be a list of sweep directories, got {value!r}")
+    dirs = [Path(v).expanduser() for v in value]
+    for d in dirs:
+        if not d.is_dir():
+            raise StqeError(
+                f"{where}: `reuse` directory '{d}' does not exist (paths are relative to the "
+                "current directory, like `out`)"
+            )
+    return dirs
 
 
 def _toml_entries(data: dict[str, Any], where: str) -> list[tuple[str, str, dict[str, Any], str]]:

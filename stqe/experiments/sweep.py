@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import shlex
 import signal
 import sys
@@ -31,7 +32,7 @@ from typing import Any, Protocol
 from stqe.config import SECTIONS, field_sections
 from stqe.errors import StqeError
 from stqe.experiments.progress import RATE_MIN_S, RATE_WINDOW_S, Progress, _duration
-from stqe.experiments.runner import check_existing
+from stqe.experiments.runner import check_existing, config_conflicts
 from stqe.experiments.spec import RunSpec, SweepSpec, from_flags, load_toml
 from stqe.status import RunLock, read_status
 
@@ -141,9 +142,13 @@ class Sweep:
             path = self.out / run.run_dir
             cfg = run.config()
             check_existing(path, cfg, run.run_dir)
-            s = RunState(run, path, cfg.to_dict())
-            st = read_status(path)
-            if st is not None:
+            reused = None if path.exists() else self._reused(run, cfg.to_dict())
+            s = RunState(run, reused or path, cfg.to_dict())
+            st = read_status(s.path)
+            if reused is not None and st is not None:
+                s.status, s.env_step, s.action = "finished", int(st["env_step"]), "skipped"
+                s.reason = f"finished in {reused.parent.parent.parent} (reused)"
+            elif st is not None:
                 s.status = str(st.get("status"))
                 s.env_step = int(st.get("env_step") or 0)
                 s.reason = str(st.get("reason") or "")
@@ -168,6 +173,26 @@ class Sweep:
         self.states = states
         return states
 
+    def _reused(self, run: RunSpec, cfg: dict[str, Any]) -> Path | None:
+        """The run directory of ``run`` in a ``reuse`` sweep directory, if one holds it finished
+        with the same config (docs/sweep.md, Reusing finished runs); else None."""
+        for base in self.spec.reuse:
+            path = base / run.run_dir
+            try:
+                st = read_status(path)
+                old = json.loads((path / "config.json").read_text())
+                same = not config_conflicts(old, cfg)
+            except (OSError, ValueError, StqeError):
+                continue
+            if (
+                same
+                and st is not None
+                and st.get("status") == "finished"
+                and int(st.get("env_step") or 0) >= int(cfg["run"]["steps"])
+            ):
+                return path
+        return None
+
     def threads_for(self, state: RunState) -> int:
         """Torch threads of a run: its config's ``threads``, else the backend's share."""
         own = int(state.config["run"]["threads"])
@@ -187,7 +212,9 @@ class Sweep:
         # Ranked over the whole grid, then filtered: the seeds keep the grid's order even when
         # the first run to do is of a later seed.
         order = run_order(
-            [s.spec for s in states], [(s.path / "checkpoint.pt").is_file() for s in states]
+            [s.spec for s in states],
+            [(s.path / "checkpoint.pt").is_file() for s in states],
+            [self.spec.phase_of(s.spec) for s in states],
         )
         return [i for i in order if i in todo]
 
@@ -464,16 +491,27 @@ class Sweep:
             raise StqeError(f"cannot use --out '{self.out}': {exc.strerror or exc}") from None
 
 
-def run_order(specs: Sequence[RunSpec], resumable: Sequence[bool]) -> list[int]:
+def run_order(
+    specs: Sequence[RunSpec], resumable: Sequence[bool], phases: Sequence[int] | None = None
+) -> list[int]:
     """The order in which a sweep hands its runs to the backend (indices into ``specs``): the
-    runs with a checkpoint first (finish what was started), then seed by seed, each seed on every
-    env and algorithm before the next seed. So a sweep stopped part-way leaves whole seeds, which
-    ``stqe report --pair`` compares on the same seeds, rather than whole algorithms."""
+    runs with a checkpoint first (finish what was started), then phase by phase (``phases[i]``,
+    the index of run i's ``[[phases]]`` table; all 0 without phases), and within a phase seed by
+    seed (seed-major), each seed on every env and algorithm before the next seed. So a sweep
+    stopped part-way leaves whole seeds, which ``stqe report --pair`` compares on the same seeds,
+    rather than whole algorithms."""
     seeds = list(dict.fromkeys(s.seed for s in specs))
     envs = list(dict.fromkeys(s.env for s in specs))
+    phase = list(phases) if phases is not None else [0] * len(specs)
     return sorted(
         range(len(specs)),
-        key=lambda i: (not resumable[i], seeds.index(specs[i].seed), envs.index(specs[i].env), i),
+        key=lambda i: (
+            not resumable[i],
+            phase[i],
+            seeds.index(specs[i].seed),
+            envs.index(specs[i].env),
+            i,
+        ),
     )
 
 
@@ -597,13 +635,18 @@ def run_cli(args: argparse.Namespace) -> int:
         states = sweep.plan()
         todo = sweep.todo()
         rest = [i for i in range(len(states)) if i not in set(todo)]
+        for k, phase in enumerate(spec.phases):
+            print(f"phase {k + 1}: {phase.describe()}")
         for k, i in enumerate([*todo, *rest]):  # in the order the runs would be handed out
             s = states[i]
             note = f" ({s.reason})" if s.reason else ""
+            if spec.phases:
+                n = spec.phase_of(s.spec)
+                note += f" [phase {n + 1}]" if n < len(spec.phases) else " [after the phases]"
             what = (
                 f"{k + 1:>3d}." if k < len(todo) else ("skip" if s.action == "skipped" else "busy")
             )
-            print(f"{what:4s} {s.status:11s} {s.env_step:>8d}  {spec.out / s.spec.run_dir}{note}")
+            print(f"{what:4s} {s.status:11s} {s.env_step:>8d}  {s.path}{note}")
         return 0
     return sweep.run()
 
