@@ -3,7 +3,7 @@
 All six algorithms are presets of one vectorized ensemble actor-critic (docs/architecture.md).
 """
 
-from stqe.api import ACCTQC, AQE, REDQ, SAC, STQE, TQC, Algorithm, load
+from stqe.api import ACCTQC, AQE, REDQ, SAC, STQE, TQC, Algorithm, STQEHonest, load
 from stqe.config import Config
 from stqe.errors import StqeError
 from stqe.multiseed import train_seeds
@@ -17,6 +17,7 @@ __all__ = [
     "REDQ",
     "SAC",
     "STQE",
+    "STQEHonest",
     "TQC",
     "Algorithm",
     "Config",

@@ -53,6 +53,7 @@ class Agent:
 
     def __init__(self, cfg: Config, obs_dim: int, act_dim: int, device: torch.device) -> None:
         self.cfg, self.device = cfg, device
+        self.act_dim = act_dim  # action dimensions (Box) or number of actions n (Discrete)
         res = resolve(cfg, act_dim, self.discrete)
         c, t, o = cfg.critic, cfg.target, cfg.optim
         self.actor, self.critic = self._networks(obs_dim, act_dim)
@@ -84,7 +85,9 @@ class Agent:
             self.calibrator = DropCalibrator(
                 res.knob_init, res.knob_max, res.knob_scale, k.calib_lr, k.calib_ema, self._set_drop
             )
-            self.tracker = ReturnTracker(o.gamma, k.calib_include_warmup, k.calib_mc_cutoff)
+            self.tracker = ReturnTracker(
+                o.gamma, k.calib_include_warmup, k.calib_mc_cutoff, k.calib_soft_return
+            )
             self.schedule = Schedule(k.calib_interval, k.calib_interval_unit, k.calib_start)
 
     def _networks(self, obs_dim: int, act_dim: int) -> tuple[Any, Any]:
@@ -108,6 +111,18 @@ class Agent:
             a = self.actor.sample(x, self.generator)[0]
         a = a.cpu().numpy()
         return a[0] if single else a
+
+    @torch.no_grad()
+    def act_with_log_prob(self, obs: np.ndarray) -> tuple[np.ndarray, float]:
+        """A stochastic action for one observation (the same draw as ``act``) and its
+        log π(a|s) (the density of the squashed action in [−1, 1]ᴬ; Discrete: log π(a|s))."""
+        x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device).unsqueeze(0)
+        a, logp = self.actor.sample(x, self.generator)
+        return a.cpu().numpy()[0], float(logp.reshape(-1)[0])
+
+    def uniform_log_prob(self) -> float:
+        """log-density of the warm-up's uniform action in [−1, 1]ᴬ: −A·log 2."""
+        return -self.act_dim * math.log(2.0)
 
     def _matmuls(self) -> torch.autocast:
         """Network passes of the updates: bf16 autocast when ``precision`` is bf16 (the master
@@ -236,6 +251,43 @@ class Agent:
         """Online values (E, N, K) at given (s, a) pairs."""
         return self.critic(obs, act)
 
+    @property
+    def soft_return(self) -> bool:
+        """Whether the calibrator's MC returns add entropy bonuses (``calib_soft_return``)."""
+        return self.tracker is not None and self.cfg.calibrator.calib_soft_return
+
+    def entropy_bonus(self, log_prob: float) -> float:
+        """−α·log π of an action taken now (α at collection time), for the soft MC return."""
+        return -float(self.alpha) * log_prob
+
+    def end_episode(self, final_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
+        """Close the tracker's running episode; with ``calib_tail = "bootstrap"`` a time-limit
+        cut (never a true terminal) gets V̂ of its final observation as its tail (§5 pitfall 2).
+        """
+        if self.tracker is None:
+            return
+        tail = None
+        if (
+            self.cfg.calibrator.calib_tail == "bootstrap"
+            and truncated
+            and not terminated
+            and self.tracker.keeps_running_episode
+        ):
+            tail = self.tail_value(final_obs)
+        self.tracker.end_episode(tail)
+
+    @torch.no_grad()
+    def tail_value(self, obs: np.ndarray) -> float:
+        """V̂(s) for the bootstrapped tail: the mean of all outputs of all target critics (no
+        drop; TQC: all atoms of all nets) at one action sampled from the current policy, minus
+        α·log π of that action with ``calib_soft_return`` (ALGORITHMS.md §5 pitfalls 1–2)."""
+        x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device).unsqueeze(0)
+        act, logp = self.actor.sample(x, self.generator)
+        value = float(self.critic.target_values(x, act).float().mean())
+        if self.cfg.calibrator.calib_soft_return:
+            value -= float(self.alpha) * float(logp.reshape(-1)[0])
+        return value
+
     def maybe_calibrate(self, env_step: int, replay: ReplayBuffer) -> CalibrationRecord | None:
         """At an episode end: run the ACC update if it is due (§6.2 cadence), then prune."""
         if self.calibrator is None or self.tracker is None or self.schedule is None:
@@ -263,6 +315,8 @@ class Agent:
             b_tilde,
             len(returns),
         )
+        if k.calib_tail != "none":
+            rec.tail_weight = float(self.tracker.tail_weights(replay.capacity).mean())
         self.tracker.prune(k.calib_window, replay.total, replay.capacity)
         return rec
 

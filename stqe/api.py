@@ -279,6 +279,13 @@ class STQE(Algorithm):
     preset = "stqe"
 
 
+class STQEHonest(Algorithm):
+    """STQE whose calibrator compares soft values with soft, tail-bootstrapped MC returns
+    (``calib_soft_return`` and ``calib_tail = "bootstrap"``; ALGORITHMS.md §5 pitfalls 1–2)."""
+
+    preset = "stqe-honest"
+
+
 class TQC(Algorithm):
     """Truncated Quantile Critics (ALGORITHMS.md §4)."""
 
@@ -291,7 +298,9 @@ class ACCTQC(Algorithm):
     preset = "acc-tqc"
 
 
-_CLASSES: dict[str, type[Algorithm]] = {c.preset: c for c in (SAC, REDQ, AQE, STQE, TQC, ACCTQC)}
+_CLASSES: dict[str, type[Algorithm]] = {
+    c.preset: c for c in (SAC, REDQ, AQE, STQE, STQEHonest, TQC, ACCTQC)
+}
 
 
 def algorithm_class(name: str) -> type[Algorithm]:

@@ -21,6 +21,9 @@ from stqe.errors import StqeError
 #: numpy's seed range (``np.random.seed`` accepts [0, 2**32 - 1]).
 SEED_MAX = 2**32 - 1
 
+#: The values of ``calib_tail`` (ALGORITHMS.md §5 pitfall 2): no tail (ACC), or bootstrapped.
+CALIB_TAILS = ("none", "bootstrap")
+
 
 def _f(default: Any, help: str, choices: tuple[Any, ...] | None = None) -> Any:
     """A dataclass field with a help text (and optional choices) for the CLI."""
@@ -96,6 +99,22 @@ class CalibratorConfig:
         0,
         "use only the first c state-action pairs of each episode for the bias (REDQ: 350 of "
         "1000 steps), so time-limit cuts barely bias the MC returns; 0: every pair (ACC)",
+    )
+    calib_tail: str = _f(
+        "none",
+        "MC returns at a time-limit cut (never at a true terminal): none sums the rewards up to "
+        "the cut (ACC); bootstrap adds gamma^(T-t)*V(s_T) to every return of the episode, "
+        "V(s_T) the mean of all target critics at the final observation and an action of the "
+        "current policy (discrete: the expectation over the policy; soft with "
+        "calib_soft_return); calibration.csv then logs the batch's "
+        "mean tail weight gamma^(T-t) (docs/algorithms/stqe.md)",
+        CALIB_TAILS,
+    )
+    calib_soft_return: bool = _f(
+        False,
+        "add the entropy bonuses -alpha*log pi(a_k|s_k) of the later actions taken (k > t; "
+        "alpha at collection time) to the MC return of step t, as REDQ's bias metric does, so "
+        "it measures the soft value the critics learn; off: plain returns (ACC)",
     )
     calib_q_estimator: str = _f(
         "all",
@@ -405,6 +424,10 @@ def resolve(cfg: Config, act_dim: int, discrete: bool = False) -> Resolved:
         if k.calib_mc_cutoff < 0:
             raise StqeError(
                 f"calib_mc_cutoff must be >= 0 (0 uses every step), got {k.calib_mc_cutoff}"
+            )
+        if k.calib_tail not in CALIB_TAILS:
+            raise StqeError(
+                f"calib_tail must be one of {', '.join(CALIB_TAILS)}, got {k.calib_tail!r}"
             )
         if not 0.0 < k.calib_ema <= 1.0:
             raise StqeError(f"calib_ema must lie in (0, 1], got {k.calib_ema}")

@@ -17,13 +17,19 @@ the policy is exact instead of sampled:
   entropy log n that α grows without bound on CartPole, docs/discrete.md).
 
 The ACC calibrator is unchanged: Monte-Carlo returns of the stored episodes against the critics
-at the taken actions. TQC and ACC-TQC are refused (config.py ``_check_discrete``).
+at the taken actions. With ``calib_soft_return`` the entropy bonus of a taken action is
+−α·log π(a|s) of the categorical policy (uniform warm-up actions: α·log n); the bootstrapped tail
+(``calib_tail``) is the exact V̂(s_T) = Σ_a π(a|s_T)(Q̄(s_T, a) − α log π(a|s_T)), Q̄ the mean of
+all target critics, without the −α log π term when the return is plain. TQC and ACC-TQC are
+refused (config.py ``_check_discrete``).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -76,6 +82,21 @@ class DiscreteAgent(Agent):
         neg_entropy = (probs * logp).sum(dim=-1, keepdim=True).detach()  # (B, 1)
         alpha_loss = -(self.log_alpha * (neg_entropy + self.target_entropy)).mean()
         return actor_loss, alpha_loss, neg_entropy
+
+    def uniform_log_prob(self) -> float:
+        """log-probability of a warm-up action drawn uniformly from the n actions: −log n."""
+        return -math.log(self.act_dim)
+
+    @torch.no_grad()
+    def tail_value(self, obs: np.ndarray) -> float:
+        """V̂(s) = Σ_a π(a|s)·(Q̄(s, a) − α·log π(a|s)) with Q̄ the mean of all target critics
+        (no drop), exact over the n actions; the entropy term only with ``calib_soft_return``."""
+        x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device).unsqueeze(0)
+        probs, logp = self.actor.probs(x)  # (1, n) each
+        q = self.critic.split(self.critic.target(x)).float().mean(dim=(0, 3))  # (1, n)
+        if self.cfg.calibrator.calib_soft_return:
+            q = q - self.alpha * logp
+        return float((probs * q).sum())
 
     def _q_at(self, obs: Tensor, act: Tensor) -> Tensor:
         return at_actions(self.critic.all_actions(obs), act)

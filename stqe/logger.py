@@ -124,7 +124,8 @@ class RunLogger:
     """Writers for train.csv, eval.csv and calibration.csv plus optional TensorBoard.
 
     With ``run_dir=None`` nothing is written to disk; the last rows stay in ``latest``.
-    ``rows`` (per CSV name) and ``purge_step`` come from a checkpoint when resuming.
+    ``rows`` (per CSV name) and ``purge_step`` come from a checkpoint when resuming;
+    ``calib_extra``: columns appended to calibration.csv's (``tail_weight`` with calib_tail).
     """
 
     TRAIN = (
@@ -180,6 +181,7 @@ class RunLogger:
         tensorboard: bool = True,
         rows: dict[str, int] | None = None,
         purge_step: int | None = None,
+        calib_extra: tuple[str, ...] = (),
     ) -> None:
         self.run_dir = run_dir
         self.latest: dict[str, dict[str, Any]] = {}
@@ -191,7 +193,7 @@ class RunLogger:
         for name, fields in (
             ("train", self.TRAIN),
             ("eval", self.EVAL),
-            ("calibration", self.CALIB),
+            ("calibration", self.CALIB + tuple(calib_extra)),
         ):
             n = None if rows is None else int(rows.get(name, 0))
             self._csv[name] = CsvLog(run_dir / f"{name}.csv", fields, n)

@@ -1,4 +1,4 @@
-"""The six algorithms as named presets of one agent (sources: ALGORITHMS.md sections cited).
+"""The six algorithms (and STQE's honest-bias variant) as named presets of one agent (sources: ALGORITHMS.md sections cited).
 
 A preset is a set of config overrides; per-environment overrides follow and user overrides last.
 Shared by all: 2×256 ReLU MLPs, Adam 3e-4, batch 256, γ 0.99, τ 0.005, replay 1e6, learned α
@@ -44,6 +44,22 @@ PRESETS: dict[str, dict[str, Any]] = {
         calib_start=0,
         calib_window=5000,
     ),
+    # STQE with an honest bias signal (issue 28; §5 pitfalls 1 and 2): the calibrator's MC
+    # returns add the entropy bonuses the soft critics learn and bootstrap time-limit cuts.
+    "stqe-honest": dict(
+        ensemble_size=10,
+        outputs=1,
+        rule="mean_of_lowest",
+        actor_reads="mean",
+        utd=5,
+        calibrate=True,
+        calib_interval=1000,
+        calib_interval_unit="grad_steps",
+        calib_start=0,
+        calib_window=5000,
+        calib_tail="bootstrap",
+        calib_soft_return=True,
+    ),
     # §4, official TQC main.py: 5 nets × 25 atoms, 2 dropped per net, 3×512 critics, G=1.
     "tqc": dict(
         ensemble_size=5,
@@ -73,7 +89,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     ),
 }
 
-ALIASES = {"acc_tqc": "acc-tqc", "acctqc": "acc-tqc"}
+ALIASES = {
+    "acc_tqc": "acc-tqc",
+    "acctqc": "acc-tqc",
+    "stqe_honest": "stqe-honest",
+    "stqehonest": "stqe-honest",
+}
 
 
 def env_overrides(algo: str, env: str) -> dict[str, Any]:
@@ -89,7 +110,10 @@ def _env_tables(algo: str) -> dict[str, dict[str, Any]]:
         import tomllib
     else:  # pragma: no cover
         import tomli as tomllib
-    text = resources.files("stqe").joinpath("hyperparams").joinpath(f"{algo}.toml").read_text()
+    try:
+        text = resources.files("stqe").joinpath("hyperparams", f"{algo}.toml").read_text()
+    except FileNotFoundError:  # a preset without a table file: no per-env values
+        return {}
     return tomllib.loads(text)
 
 

@@ -276,7 +276,7 @@ class Trainer:
         if _checkpoint is not None:
             self._load_checkpoint(_checkpoint)
             rows, purge = _checkpoint["log_rows"], self.env_step + 1
-        self.logger = RunLogger(run_dir, tensorboard, rows, purge)
+        self.logger = RunLogger(run_dir, tensorboard, rows, purge, calib_columns(cfg))
         # episode-end snapshots: kept for a run directory, or once a CheckpointCallback asks
         self.keep_snapshots = run_dir is not None
         self._boundary = self._capture() if run_dir is not None else None
@@ -390,7 +390,16 @@ class Trainer:
             self._reset_seed = None
             self._obs = self._checked_obs(obs, "reset observation")
         in_warmup = self.env_step < r.warmup
-        action = self.env.action_space.sample() if in_warmup else agent.act(self._obs)
+        bonus = 0.0  # −α·log π of the action, for calib_soft_return's MC returns
+        if in_warmup:
+            action = self.env.action_space.sample()
+            if agent.soft_return:
+                bonus = agent.entropy_bonus(agent.uniform_log_prob())
+        elif agent.soft_return:
+            action, log_prob = agent.act_with_log_prob(self._obs)
+            bonus = agent.entropy_bonus(log_prob)
+        else:
+            action = agent.act(self._obs)
         next_obs, reward, term, trunc, _ = self.env.step(action)
         reward = float(reward)
         if not math.isfinite(reward):
@@ -405,19 +414,19 @@ class Trainer:
         self._env_window += 1
         self._ep_return += reward
         if agent.tracker is not None:
-            agent.tracker.observe(transition, reward, in_warmup)
+            agent.tracker.observe(transition, reward, in_warmup, bonus)
         episode_end = bool(term or trunc)
         if episode_end:
             self.episodes += 1
             self.last_episode_return, self._ep_return = self._ep_return, 0.0
             if agent.tracker is not None:
-                agent.tracker.end_episode()
+                agent.end_episode(next_obs, bool(term), bool(trunc))
                 try:
                     rec = agent.maybe_calibrate(self.env_step, self.replay)
                 except FloatingPointError as exc:
                     raise self._diverged(str(exc)) from None
                 if rec is not None:
-                    self.logger.log("calibration", vars(rec))
+                    self.logger.log("calibration", rec.row())
             self._obs = None
         else:
             self._obs = next_obs
@@ -745,6 +754,12 @@ def run_loop(
         callback.on_training_end()
     if stopped is not None:
         raise RunInterrupted(stopped, lead.env_step, lead.checkpoint_step)
+
+
+def calib_columns(cfg: Config) -> tuple[str, ...]:
+    """calibration.csv's columns beyond the ACC ones: ``tail_weight`` with ``calib_tail``
+    (default runs keep the original header, so their files stay byte-identical)."""
+    return ("tail_weight",) if cfg.calibrator.calib_tail != "none" else ()
 
 
 def clear_run_dir(run_dir: Path) -> None:
