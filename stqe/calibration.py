@@ -95,9 +95,7 @@ class ReturnTracker:
         self._start_in_warmup = False
         self._newest = 0  # global count of transitions observed (= the buffer's total)
 
-    def observe(
-        self, transition: int, reward: float, in_warmup: bool, bonus: float = 0.0
-    ) -> None:
+    def observe(self, transition: int, reward: float, in_warmup: bool, bonus: float = 0.0) -> None:
         """Record one step; ``transition`` is the buffer's global count of this transition,
         ``bonus`` = −α·log π(a|s) of its action (used by ``soft`` trackers only)."""
         if self._start is None:

@@ -1,4 +1,5 @@
-"""The six algorithms (and STQE's honest-bias variant) as named presets of one agent (sources: ALGORITHMS.md sections cited).
+"""The six algorithms as named presets of one agent (sources: ALGORITHMS.md sections cited),
+plus ``stqe-honest``, STQE with the calibrator's two MC-return corrections (issue 28).
 
 A preset is a set of config overrides; per-environment overrides follow and user overrides last.
 Shared by all: 2×256 ReLU MLPs, Adam 3e-4, batch 256, γ 0.99, τ 0.005, replay 1e6, learned α
