@@ -168,6 +168,16 @@ CONFIG_CASES: dict[str, tuple[str, dict[str, Any], str]] = {
         {"calib_mc_cutoff": -1},
         r"^calib_mc_cutoff must be >= 0 \(0 uses every step\), got -1$",
     ),
+    "calib_tail choice": (
+        "stqe",
+        {"calib_tail": "mc"},
+        r"^calib_tail must be one of none, bootstrap, got 'mc'$",
+    ),
+    "calib_soft_return int": (
+        "stqe",
+        {"calib_soft_return": 1},
+        r"^calib_soft_return must be true or false \(a bool\), got 1 \(int\)$",
+    ),
 }
 
 

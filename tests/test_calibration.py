@@ -290,7 +290,7 @@ def test_tracker_state_roundtrip_with_cutoff_and_old_format() -> None:
     old = ReturnTracker(0.9)
     _feed(old, [3, 4], warmup=0)
     state = old.state_dict()
-    state["episodes"] = [(a, b) for a, b, _ in state["episodes"]]
+    state["episodes"] = [(e[0], e[1]) for e in state["episodes"]]
     state.pop("newest")
     back = ReturnTracker(0.9)
     back.load_state_dict(state)

@@ -2,10 +2,10 @@
 
 The contract (CPU): ``stqe train`` processes are killed with SIGKILL at a random moment and
 continued with ``stqe train --resume``; train.csv, eval.csv and calibration.csv must equal an
-uninterrupted run's in every column but the wall-clock and speed ones, for SAC, STQE and ACC-TQC
-(STQE killed twice), and so must the final weights. Also: SIGTERM, ``--steps`` beyond the
-configured total, the API's ``load(run_dir)`` + ``learn``, TensorBoard's purge on resume, and
-the replay buffer's save-as-of-the-last-episode-end.
+uninterrupted run's in every column but the wall-clock and speed ones, for SAC, STQE,
+stqe-honest and ACC-TQC (STQE killed twice), and so must the final weights. Also: SIGTERM,
+``--steps`` beyond the configured total, the API's ``load(run_dir)`` + ``learn``,
+TensorBoard's purge on resume, and the replay buffer's save-as-of-the-last-episode-end.
 """
 
 from __future__ import annotations
@@ -43,6 +43,8 @@ BASE = [
 EXTRA = {
     "sac": [],
     "stqe": ["--ensemble-size", "4", "--calib-interval", "100"],
+    # both MC-return corrections: entropy bonuses and bootstrapped tails must resume exactly
+    "stqe-honest": ["--ensemble-size", "4", "--calib-interval", "100"],
     "acc-tqc": [
         "--calib-start",
         "0",
@@ -136,7 +138,7 @@ def references(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {algo: out / algo for algo in EXTRA}
 
 
-@pytest.mark.parametrize("algo", ["sac", "stqe", "acc-tqc"])
+@pytest.mark.parametrize("algo", ["sac", "stqe", "stqe-honest", "acc-tqc"])
 def test_sigkill_then_resume_equals_an_uninterrupted_run(algo, references, tmp_path):
     # a different kill point every time the suite runs; STQE_KILL_SEED=N replays a failure
     seed = int(os.environ.get("STQE_KILL_SEED", random.randrange(2**32)))
