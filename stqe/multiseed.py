@@ -7,7 +7,10 @@ matmul per layer over S·E critic members (S actors), one fused Adam step and on
 while each agent still owns its parameters (as views) and its optimiser state (as views). The
 trainers of the seeds therefore keep working as single runs: each acts, evaluates, calibrates,
 logs and writes checkpoints and model files of the single-run format into its own run
-directory, so ``stqe train --resume`` of one seed's directory continues it alone.
+directory, so ``stqe train --resume`` of one seed's directory continues it alone. The
+calibrator's MC-return options (``calib_soft_return``'s log π at acting, ``calib_tail``'s value
+of the final state) run in each trainer's env step on its own agent, whose weights are views of
+the group's, so they work in a group as in a single run.
 
 Same arithmetic per seed as a single run (ALGORITHMS.md §1–6): each seed draws its minibatch
 indices, policy noise and member subsets from its own generator in the single run's order, its
