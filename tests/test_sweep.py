@@ -573,3 +573,107 @@ def test_ray_missing_is_one_clear_line(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     with pytest.raises(StqeError, match=r"pip install 'stqe\[ray\]'"):
         ray_backend.RayBackend()
+
+
+PHASED = """
+out = "{out}"
+reuse = ["{reuse}"]
+envs = ["Pendulum-v1", "MountainCarContinuous-v0"]
+seeds = "0-1"
+
+[[phases]]
+envs = ["MountainCarContinuous-v0"]
+
+[overrides]
+steps = 300
+warmup = 50
+
+[algos.sac]
+
+[variants.aqe-k0]
+algo = "aqe"
+drop = 0
+"""
+
+
+def _phased_spec(tmp_path: Path) -> Any:
+    old = tmp_path / "old"
+    old.mkdir(exist_ok=True)
+    path = tmp_path / "phased.toml"
+    path.write_text(PHASED.format(out=tmp_path / "new", reuse=old))
+    return load_toml(path), old
+
+
+def test_phases_come_first_and_go_seed_major_within(tmp_path: Path) -> None:
+    """[[phases]]: the runs of phase 1 (every algo of MountainCar) are handed out before the
+    rest, and inside each part seed by seed (every env x variant of seed 0, then seed 1)."""
+    from stqe.experiments.sweep import run_order
+
+    spec, _ = _phased_spec(tmp_path)
+    names = [r.run_dir for r in spec.runs]
+    phases = [spec.phase_of(r) for r in spec.runs]
+    order = [names[i] for i in run_order(spec.runs, [False] * len(names), phases)]
+    assert order == [
+        "sac/MountainCarContinuous-v0/s0",
+        "aqe-k0/MountainCarContinuous-v0/s0",
+        "sac/MountainCarContinuous-v0/s1",
+        "aqe-k0/MountainCarContinuous-v0/s1",
+        "sac/Pendulum-v1/s0",
+        "aqe-k0/Pendulum-v1/s0",
+        "sac/Pendulum-v1/s1",
+        "aqe-k0/Pendulum-v1/s1",
+    ]
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ('[[phases]]\nenvs = ["Walker2d-v5"]\n', "is not in the file's `envs`"),
+        ("[[phases]]\ncolour = 1\n", "unknown key 'colour'"),
+        ('[[phases]]\nseeds = "x"\n', "bad seeds"),
+        ('reuse = ["/no/such/dir"]\n', "does not exist"),
+    ],
+)
+def test_bad_phases_and_reuse_are_refused(tmp_path: Path, table: str, message: str) -> None:
+    path = tmp_path / "bad.toml"
+    head = table if table.startswith("reuse") else ""
+    tail = "" if head else table
+    path.write_text(
+        f'{head}out = "{tmp_path / "o"}"\nenvs = ["Pendulum-v1"]\nalgos = ["sac"]\n{tail}'
+    )
+    with pytest.raises(StqeError, match=message):
+        load_toml(path)
+    assert not (tmp_path / "o").exists()
+
+
+def test_reuse_counts_finished_runs_of_the_same_config_only(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A run finished in a `reuse` directory with this config is skipped (and listed where it
+    lies); one with another config, or unfinished, is run in the sweep's own `out`."""
+    spec, old = _phased_spec(tmp_path)
+    by_dir = {r.run_dir: r for r in spec.runs}
+    same = by_dir["sac/Pendulum-v1/s0"]
+    other = by_dir["sac/Pendulum-v1/s1"]
+    unfinished = by_dir["aqe-k0/Pendulum-v1/s0"]
+    for run, cfg, status in (
+        (same, same.config(), "finished"),
+        (other, make_config("sac", "Pendulum-v1", seed=1, steps=300, warmup=60), "finished"),
+        (unfinished, unfinished.config(), "interrupted"),
+    ):
+        d = old / run.run_dir
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps(cfg.to_dict()))
+        (d / "status.json").write_text(
+            json.dumps({"status": status, "env_step": 300, "steps": 300})
+        )
+    sweep = Sweep(spec)
+    states = {s.spec.run_dir: s for s in sweep.plan()}
+    assert states["sac/Pendulum-v1/s0"].action == "skipped"
+    assert states["sac/Pendulum-v1/s0"].path == old / "sac/Pendulum-v1/s0"
+    assert "reused" in states["sac/Pendulum-v1/s0"].reason
+    for name in ("sac/Pendulum-v1/s1", "aqe-k0/Pendulum-v1/s0"):
+        assert states[name].action == "none"
+        assert states[name].path == spec.out / name
+    todo = {states_list.spec.run_dir for states_list in (sweep.states[i] for i in sweep.todo())}
+    assert "sac/Pendulum-v1/s0" not in todo and len(todo) == 7

@@ -5,6 +5,7 @@ the performance profile; each written atomically as a PNG (docs/report.md, "Outp
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
@@ -23,7 +24,11 @@ FIGURES = {
     "fig11": "fig11_stqe_calibration.png",
     "bias": "bias_probe.png",
     "profile": "performance_profile.png",
+    "fig12": "fig12_drop_by_env.png",
 }
+#: Colours of environments where a figure colours by env (Fig. 11 and 12 with several envs).
+ENV_PALETTE = ("#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#66a61e", "#e6ab02", "#a6761d")
+LINESTYLES = ("-", "--", ":", "-.")
 #: Fixed colour per algorithm (runs.ALGO_ORDER) across every figure; other groups take the next.
 PALETTE = (
     "#1f77b4",  # sac: blue
@@ -110,6 +115,36 @@ def zoom_bottom(threshold: float) -> float:
     return threshold - max(abs(threshold) / 2.0, 50.0)
 
 
+def env_colours(envs: Iterable[str]) -> dict[str, str]:
+    """One colour per env (sorted), for figures whose lines are told apart by env."""
+    return {e: ENV_PALETTE[i % len(ENV_PALETTE)] for i, e in enumerate(sorted(set(envs)))}
+
+
+def zoom_from_data(
+    groups: dict[tuple[str, str], list[Run]], thresholds: Mapping[str, Mapping[str, Any]]
+) -> dict[str, float]:
+    """Fig. 9's lower y limit per env: the lower of :func:`zoom_bottom` of its threshold and
+    the lowest mean curve (over seeds) after the first third of the steps, less 10 % of that
+    curve range: the later part of training fills the panel whatever the threshold (Hopper-v5's
+    3800 alone would leave it nearly empty)."""
+    out: dict[str, float] = {}
+    for env in _envs(groups):
+        base = zoom_bottom(float(thresholds[env]["value"])) if env in thresholds else math.inf
+        late: list[float] = []
+        for (_, e), runs in groups.items():
+            if e != env:
+                continue
+            c = curve(runs, "return_mean")
+            if c["steps"].size:
+                keep = (c["steps"] > c["steps"].max() / 3) & np.isfinite(c["mean"])
+                late += [float(v) for v in c["mean"][keep]]
+        if late:
+            low, high = min(late), max(late)
+            base = min(base, low - 0.1 * max(high - low, 1.0))
+        out[env] = base if math.isfinite(base) else -300.0
+    return out
+
+
 def fig_learning_curves(
     groups: dict[tuple[str, str], list[Run]],
     cmap: dict[str, str],
@@ -155,14 +190,18 @@ def fig_stage_table(table: dict[str, Any], width: int, path: Path) -> Path:
     fig = _figure(
         figsize=(
             2.3 * (max((len(table[e]["algos"]) for e in envs), default=1) + 2),
-            0.45 * (sum(heights) + len(heights)) + 0.6 * len(heights),
+            0.5 * (sum(heights) + len(heights)) + 0.7 * len(heights),
         )
     )
-    axes = fig.subplots(max(1, len(envs)), 1, squeeze=False, height_ratios=heights)[:, 0]
+    ratios = [h + 1 for h in heights]  # + the header row
+    axes = fig.subplots(max(1, len(envs)), 1, squeeze=False, height_ratios=ratios)[:, 0]
+    fig.subplots_adjust(hspace=0.45)
     for ax, env in zip(axes, envs, strict=False):
         ax.axis("off")
         t = table[env]
-        ax.set_title(f"{env}: return per stage (a, a+{width:,}]; mean [95 % CI], n", fontsize=9)
+        ax.set_title(
+            f"{env}: return per stage (a, a+{width:,}]; mean [95 % CI], n", fontsize=9, pad=8
+        )
         if not t["stages"]:
             ax.text(0.5, 0.5, "no stage covered completely by any run", ha="center")
             continue
@@ -180,12 +219,11 @@ def fig_stage_table(table: dict[str, Any], width: int, path: Path) -> Path:
             cellText=text,
             rowLabels=[r["label"] for r in t["stages"]],
             colLabels=[*t["algos"], "best"],
-            loc="center",
+            bbox=[0.0, 0.0, 1.0, 1.0],  # the table fills its axes and ends below the title
             cellLoc="center",
         )
         tab.auto_set_font_size(False)
         tab.set_fontsize(8)
-        tab.scale(1.0, 2.6)
         for rc in bold:
             if rc is not None:
                 cell = tab[rc]
@@ -231,12 +269,17 @@ def fig_calibration(runs: Sequence[Run], cmap: dict[str, str], path: Path) -> Pa
         ("drop", "K (target values dropped,\ninteger)"),
         ("bias_normalized", "b̃ = (Q̄ − R̄)/ν\n> 0: overestimation"),
     )
+    ecol = env_colours(_envs(groups))
+    algos = sorted({a for a, _ in groups})
     for (algo, env), rs in groups.items():
-        colour = cmap[algo]
+        # several envs: colour by env, line style by algorithm (one colour per algorithm
+        # would draw every env of it alike)
+        colour = ecol[env] if many_envs else cmap[algo]
+        ls = LINESTYLES[algos.index(algo) % len(LINESTYLES)] if many_envs else "-"
         label = f"{algo} ({env})" if many_envs else algo
         for ax, (col, _) in zip(axes, panels, strict=True):
             draw = ax.step if col == "drop" else ax.plot
-            kw = {"where": "post"} if col == "drop" else {}
+            kw: dict[str, Any] = {"where": "post"} if col == "drop" else {}
             for r in rs:
                 draw(r.calib["env_step"], r.calib[col], color=colour, lw=0.7, alpha=0.45, **kw)
             grid, mean = _mean_over_reached([(r.calib["env_step"], r.calib[col]) for r in rs])
@@ -245,6 +288,7 @@ def fig_calibration(runs: Sequence[Run], cmap: dict[str, str], path: Path) -> Pa
                     grid,
                     mean,
                     color=colour,
+                    ls=ls,
                     lw=2.2,
                     label=f"{_group_legend_label(label, rs)}: mean over the seeds that reached "
                     "each step (thin: each seed)",
@@ -285,30 +329,105 @@ def fig_bias_probe(
 
 
 def fig_profile(data: dict[str, Any], cmap: dict[str, str], path: Path) -> Path:
-    """Performance profile: fraction of runs with normalised final return >= τ."""
-    fig = _figure(figsize=(7, 4.8))
-    ax = fig.subplots()
+    """Performance profile: fraction of runs with normalised final return >= τ, one panel per
+    group (its line and band in colour, every other group's line thin grey), so bands never
+    cover each other."""
+    algos = list(data["algos"])
+    ncol = min(3, max(1, len(algos)))
+    nrow = max(1, math.ceil(len(algos) / ncol))
+    fig = _figure(figsize=(4.2 * ncol, 3.4 * nrow + 0.6))
+    axes = fig.subplots(nrow, ncol, squeeze=False, sharex=True, sharey=True).ravel()
     taus = np.asarray(data["taus"])
-    for algo, d in data["algos"].items():
-        ax.plot(
-            taus,
-            d["profile"],
-            color=cmap[algo],
-            lw=2,
-            label=f"{algo} ({len(d['envs'])} env{'s' if len(d['envs']) != 1 else ''})",
-        )
+    for ax, algo in zip(axes, algos, strict=False):
+        for other in algos:
+            if other != algo:
+                prof = data["algos"][other]["profile"]
+                ax.plot(taus, prof, color="0.7", lw=0.9, drawstyle="steps-post", zorder=1)
+        d = data["algos"][algo]
+        ax.plot(taus, d["profile"], color=cmap[algo], lw=2.2, drawstyle="steps-post", zorder=3)
         lo, hi = np.asarray(d["ci_low"], float), np.asarray(d["ci_high"], float)
         ok = np.isfinite(lo)
         if ok.any():
-            ax.fill_between(taus, lo, hi, where=ok, color=cmap[algo], alpha=0.2, lw=0)
-    ax.set_xlabel("τ: final return, min–max normalised over all runs of each env")
-    ax.set_ylabel("fraction of runs with score ≥ τ")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(
-        "Performance profile (mean over envs), 95 % stratified bootstrap band", fontsize=10
+            ax.fill_between(
+                taus, lo, hi, where=ok, color=cmap[algo], alpha=0.2, lw=0, step="post", zorder=2
+            )
+        n_env = len(d["envs"])
+        ax.set_title(f"{algo} ({n_env} env{'s' if n_env != 1 else ''})", fontsize=10)
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    for ax in axes[len(algos) :]:
+        ax.axis("off")
+    for ax in axes[(nrow - 1) * ncol :]:
+        ax.set_xlabel("τ (final return, min–max\nnormalised per env)", fontsize=9)
+    for ax in axes[::ncol]:
+        ax.set_ylabel("fraction of runs ≥ τ", fontsize=9)
+    fig.suptitle(
+        "Performance profile (mean over envs), 95 % stratified bootstrap band; grey: the "
+        "other groups",
+        fontsize=10,
     )
-    ax.grid(alpha=0.3)
-    _legend_below(ax, len(data["algos"]))
+    return save_png(fig, path)
+
+
+def _range_band(
+    x_y: Sequence[tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(grid, mean, low, high) over the series that reach each grid step: Fig. 12's band is
+    the range over seeds (with 3 seeds a bootstrap interval is little more than that)."""
+    grid = np.array(sorted({float(s) for x, _ in x_y for s in x}))
+    if not grid.size:
+        return grid, grid, grid, grid
+    vals = np.array([_step_values(x, y, grid) for x, y in x_y])
+    n = np.isfinite(vals).sum(axis=0)
+    mean = np.where(n > 0, np.nansum(vals, axis=0) / np.maximum(n, 1), np.nan)
+    safe = np.where(np.isfinite(vals), vals, np.nan)
+    with np.errstate(all="ignore"):
+        lo = np.where(n > 0, np.nanmin(np.where(n > 0, safe, 0.0), axis=0), np.nan)
+        hi = np.where(n > 0, np.nanmax(np.where(n > 0, safe, 0.0), axis=0), np.nan)
+    return grid, mean, lo, hi
+
+
+def fig_drop_by_env(
+    groups: dict[tuple[str, str], list[Run]], labels: Sequence[str], path: Path
+) -> Path | None:
+    """Fig. 12: κ and K of each tuned group in ``labels`` over env steps, one colour per env
+    (line style per group), mean over seeds with the range over seeds as a band."""
+    chosen = {
+        k: [r for r in rs if r.calib and r.calib["env_step"].size]
+        for k, rs in groups.items()
+        if k[0] in labels
+    }
+    chosen = {k: rs for k, rs in chosen.items() if rs}
+    if not chosen:
+        return None
+    ecol = env_colours(e for _, e in chosen)
+    fig = _figure(figsize=(8, 6.5))
+    axes = fig.subplots(2, 1, sharex=True)
+    for (label, env), rs in chosen.items():
+        ls = LINESTYLES[list(labels).index(label) % len(LINESTYLES)]
+        for ax, col in zip(axes, ("knob_after", "drop"), strict=True):
+            grid, mean, lo, hi = _range_band([(r.calib["env_step"], r.calib[col]) for r in rs])
+            step = "post" if col == "drop" else None
+            ax.plot(
+                grid,
+                mean,
+                color=ecol[env],
+                ls=ls,
+                lw=2,
+                drawstyle="steps-post" if step else "default",
+                label=f"{label}, {env} (n={len(rs)})",
+            )
+            ax.fill_between(grid, lo, hi, color=ecol[env], alpha=0.18, lw=0, step=step)
+    axes[0].set_ylabel("κ (continuous drop count)", fontsize=9)
+    axes[1].set_ylabel("K (target values dropped)", fontsize=9)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].set_title(
+        "Drop count of the tuned variants per env: mean over seeds, band = range over seeds",
+        fontsize=10,
+    )
+    axes[1].set_xlabel("environment steps")
+    _legend_below(axes[1], len(chosen), offset=-0.25)
     return save_png(fig, path)
 
 

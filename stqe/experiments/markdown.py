@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
 from typing import Any
 
 from stqe.experiments import stats
+from stqe.experiments.dropsweep import markdown as dropsweep_markdown
 from stqe.experiments.figures import zoom_bottom
-from stqe.experiments.formatting import _ci, _num, _verdict_text
+from stqe.experiments.formatting import _ci, _md_table, _num, _verdict_text
 from stqe.experiments.pairs import markdown as pairs_markdown
 
 
@@ -34,15 +34,11 @@ def _cell_md(s: dict[str, Any], bold: bool) -> str:
     return f"{mean} {_ci(s)}, IQM {_num(s['iqm'])}, {n}"
 
 
-def _md_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> list[str]:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c).replace("|", "\\|") for c in r) + " |" for r in rows]
-    return lines
-
-
 def _zoom_text(data: dict[str, Any]) -> str:
-    per_env = data["steps_to_threshold"]["threshold"]
-    return ", ".join(f"{e}: {zoom_bottom(t['value']):g}" for e, t in per_env.items())
+    zoom = data.get("fig9_zoom") or {
+        e: zoom_bottom(t["value"]) for e, t in data["steps_to_threshold"]["threshold"].items()
+    }
+    return ", ".join(f"{e}: {v:g}" for e, v in zoom.items())
 
 
 def _thresholds_text(per_env: dict[str, dict[str, Any]]) -> str:
@@ -127,6 +123,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         lines += [*_md_table(header, rows), ""]
 
     lines += pairs_markdown(data.get("paired_differences") or [], p["ci"])
+    lines += dropsweep_markdown(data.get("drop_sweep") or [])
     lines += [
         "## Final return (finished runs only)",
         "",
@@ -287,14 +284,18 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
     lines += ["## Figures", ""]
     captions = {
         "fig8": "Fig. 8: mean evaluation return vs env steps, band = 95 % bootstrap CI over seeds",
-        "fig9": "Fig. 9: as Fig. 8 with the y-axis from each env's threshold − "
-        f"max(|threshold|/2, 50) ({_zoom_text(data)})",
+        "fig9": "Fig. 9: as Fig. 8 zoomed on the later part of training: the y-axis from the "
+        "lower of each env's threshold − max(|threshold|/2, 50) and the lowest mean curve after "
+        f"the first third of the steps, less 10 % of the range ({_zoom_text(data)})",
+        "fig12": "Fig. 12: the drop count of each tuned variant per env (κ and its integer K), "
+        "mean over seeds, band = range over the seeds that reached each step",
         "fig11": "Fig. 11: κ, K and the normalised bias b̃ = (Q̄ − R̄)/ν (> 0: overestimation) "
         "of calibrated runs; thin: each seed, bold: mean",
         "bias": "Critic-bias probe: (Q̄ − R̄)/max(|R̄|, 10) on stochastic rollouts "
         "(> 0: overestimation), band = 95 % bootstrap CI",
         "profile": "Performance profile over environments (final return, min–max normalised "
-        "per env), 95 % stratified bootstrap band",
+        "per env), one panel per group against the others in grey, 95 % stratified bootstrap "
+        "band",
     }
     for key, cap in captions.items():
         if key in figures:

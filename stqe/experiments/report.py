@@ -35,16 +35,19 @@ import numpy as np
 
 from stqe.errors import StqeError
 from stqe.experiments import stats
+from stqe.experiments.dropsweep import drop_sweep
 from stqe.experiments.figures import (
     FIGURES,
     colour_map,
     fig_bias_probe,
     fig_calibration,
+    fig_drop_by_env,
     fig_learning_curves,
     fig_profile,
     fig_stage_table,
-    zoom_bottom,
+    zoom_from_data,
 )
+from stqe.experiments.figures import zoom_bottom as zoom_bottom
 from stqe.experiments.markdown import _markdown
 from stqe.experiments.pairs import paired_table, parse_pairs
 from stqe.experiments.runs import (
@@ -524,7 +527,9 @@ def build_report(
             "groups": threshold_table(groups, threshold),
         },
         "published_table1": _published(table, stage),
+        "drop_sweep": drop_sweep(groups),
     }
+    data["fig9_zoom"] = zoom_from_data(groups, data["steps_to_threshold"]["threshold"])
     if len(_envs(groups)) > 1:
         data["performance_profile"] = profile_data(groups)
     return runs, data
@@ -551,13 +556,16 @@ def write_report(
     figures: dict[str, str] = {}
     fig_learning_curves(groups, cmap, out_dir / FIGURES["fig8"], width=stage)
     figures["fig8"] = FIGURES["fig8"]
-    zoom = {e: zoom_bottom(t["value"]) for e, t in data["steps_to_threshold"]["threshold"].items()}
+    zoom = data["fig9_zoom"]
     fig_learning_curves(groups, cmap, out_dir / FIGURES["fig9"], bottom=zoom, width=stage)
     figures["fig9"] = FIGURES["fig9"]
     fig_stage_table(data["table1"]["envs"], stage, out_dir / FIGURES["fig10"])
     figures["fig10"] = FIGURES["fig10"]
     if fig_calibration(runs, cmap, out_dir / FIGURES["fig11"]) is not None:
         figures["fig11"] = FIGURES["fig11"]
+    tuned = sorted({t for fam in data["drop_sweep"] for t in fam["tuned"]}, key=_algo_key)
+    if tuned and fig_drop_by_env(groups, tuned, out_dir / FIGURES["fig12"]) is not None:
+        figures["fig12"] = FIGURES["fig12"]
     fig_bias_probe(groups, cmap, out_dir / FIGURES["bias"])
     figures["bias"] = FIGURES["bias"]
     if "performance_profile" in data:

@@ -13,7 +13,7 @@ import json
 import math
 import os
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +50,7 @@ class Run:
     reached: int  # env steps reached (status.json, else the last evaluation)
     wall_s: float = math.nan  # compute time over every process that ran it (train.csv)
     steps_per_s: float = math.nan  # median training speed after the warm-up (train.csv)
+    config: dict[str, Any] = field(default_factory=dict)  # config.json as read
 
     @property
     def last_eval_step(self) -> int:
@@ -200,6 +201,7 @@ def load_run(path: str | os.PathLike[str]) -> Run:
         steps = int(st.get("steps") or steps)
     wall_s, steps_per_s = run_timing(run_dir / "train.csv")
     return Run(
+        config=cfg,
         wall_s=wall_s,
         steps_per_s=steps_per_s,
         path=run_dir,

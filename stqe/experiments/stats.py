@@ -289,3 +289,59 @@ def stratified_bootstrap_ci(
         **_rng_kwargs(seed),
     )
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+# ------------------------------------------------- across environments: rliable's estimators
+# rliable (Agarwal et al., "Deep RL at the Edge of the Statistical Precipice", NeurIPS 2021) is
+# the reference implementation. It is not a dependency: rliable 1.2.0 installs with the pinned
+# stack but fails on import (arch 7.2.0 with pandas 3.1: `deprecate_kwarg() missing ...
+# 'new_arg_name'`), so the two estimators below follow its definitions with scipy.
+def pooled_iqm(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
+    """IQM over every run of every stratum pooled (rliable ``aggregate_iqm`` on the (runs ×
+    tasks) score matrix: 25 % trimmed from each end of all scores together)."""
+    return np.asarray(_st.trim_mean(np.concatenate(samples, axis=axis), IQM_CUT, axis=axis))
+
+
+def probability_of_improvement(*pairs: np.ndarray, axis: int = -1) -> np.ndarray:
+    """P(X > Y) averaged over tasks: ``pairs`` = (x_1, y_1, x_2, y_2, ...), one (x, y) per task;
+    per task the Mann–Whitney statistic over all (x_i, y_j) pairs, ties counting ½ (rliable
+    ``probability_of_improvement``)."""
+    if len(pairs) % 2:
+        raise ValueError("probability_of_improvement takes (x, y) samples in pairs")
+    per_task = []
+    for x, y in zip(pairs[::2], pairs[1::2], strict=True):
+        xa = np.expand_dims(np.moveaxis(np.asarray(x, float), axis, -1), -1)
+        ya = np.expand_dims(np.moveaxis(np.asarray(y, float), axis, -1), -2)
+        per_task.append(((xa > ya) + 0.5 * (xa == ya)).mean(axis=(-2, -1)))
+    return np.mean(per_task, axis=0)
+
+
+def stratified_interval(
+    samples: Sequence[Any],
+    statistic: Callable[..., Any],
+    *,
+    seed: int = SEED,
+    n_resamples: int = N_RESAMPLES,
+) -> tuple[float, float, float]:
+    """(point, low, high) of ``statistic(*samples, axis=-1)`` with a stratified percentile
+    bootstrap (each sample — a task's runs — resampled on its own, as rliable's
+    ``StratifiedBootstrap``); no interval when a sample has fewer than 2 runs or all values
+    agree."""
+    xs = tuple(_finite(s) for s in samples)
+    if not xs or any(x.size == 0 for x in xs):
+        return math.nan, math.nan, math.nan
+    point = float(statistic(*xs, axis=-1))
+    if any(x.size < 2 for x in xs):
+        return point, math.nan, math.nan
+    if all(np.all(x == xs[0][0]) for x in xs):
+        return point, point, point
+    res = _st.bootstrap(
+        xs,
+        statistic,
+        n_resamples=n_resamples,
+        method=CI_METHOD,
+        confidence_level=CONFIDENCE,
+        paired=False,
+        **_rng_kwargs(seed),
+    )
+    return point, float(res.confidence_interval.low), float(res.confidence_interval.high)

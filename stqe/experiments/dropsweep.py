@@ -1,0 +1,362 @@
+"""Fixed drop counts against a tuned one: does one self-tuning default replace tuning K?
+
+``stqe report`` finds, in the runs it reads, every *drop family*: groups (labels) whose runs
+share every config field but the drop count and the calibrator (same preset rule, N, outputs,
+G, networks, steps, warm-up, evaluation, ...). In a family, the groups with the calibrator off
+are *fixed-K* variants (``target.drop`` = K) and those with it on are *tuned* variants (STQE,
+ACC-TQC, or a variant of theirs). Nothing depends on the labels. With at least two fixed-K
+variants and one tuned variant the report adds (docs/report.md, "Fixed K against tuned K"):
+
+* per env: each variant's score — the mean over a run's evaluations (the area under its
+  learning curve per evaluation) — over seeds; the best and the worst fixed K (highest and
+  lowest mean score); each tuned variant minus the best and minus the worst fixed K, paired on
+  seeds, with the verdict rule of ``--pair`` (stqe/experiments/pairs.py);
+* across envs: whether the best fixed K differs between envs (the premise of the question);
+  each variant's normalised score — per env ``(x − worst) / (best − worst)`` with best and
+  worst the fixed-K means, so the best fixed K scores 1 and the worst 0 — as the mean over envs
+  per seed with a CI over seeds, and as the IQM over all (env, seed) scores with a stratified
+  bootstrap CI; and the probability of improvement P(tuned > fixed K) with a stratified CI.
+
+The best fixed K is picked on the same runs it is scored on: it is an oracle with hindsight,
+an upper bound for anyone who must choose K before seeing the results. Only finished runs
+count. Bias sign conventions do not enter here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from stqe.experiments import stats
+from stqe.experiments.formatting import _ci, _md_table, _num
+from stqe.experiments.pairs import verdict
+from stqe.experiments.runs import Run, _algo_key, _envs
+
+#: Config fields that may differ inside a drop family (plus the whole calibrator section).
+FREE_FIELDS = {
+    ("", "algo"),
+    ("target", "drop"),
+    ("run", "seed"),
+    ("run", "label"),
+    ("run", "threads"),
+    ("run", "device"),
+    ("run", "plots"),
+}
+#: Target rules whose drop count a calibrator tunes.
+DROP_RULES = ("mean_of_lowest", "truncated_quantiles")
+
+
+def _family_key(cfg: dict[str, Any]) -> str:
+    """Every config field a family shares, as one comparable string."""
+    parts = []
+    for sec, body in sorted(cfg.items()):
+        if sec == "calibrator":
+            continue
+        if not isinstance(body, dict):
+            if ("", sec) not in FREE_FIELDS:
+                parts.append(f"{sec}={body!r}")
+            continue
+        parts += [
+            f"{sec}.{k}={v!r}" for k, v in sorted(body.items()) if (sec, k) not in FREE_FIELDS
+        ]
+    return ";".join(parts)
+
+
+def _score(run: Run) -> float:
+    """A run's score: the mean of its evaluation returns (area under the curve per eval)."""
+    return float(np.mean(run.eval["return_mean"]))
+
+
+def _finished(runs: Sequence[Run]) -> list[Run]:
+    return [r for r in runs if r.finished and r.eval["env_step"].size]
+
+
+def find_families(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]]:
+    """The drop families of ``groups``: ``{"fixed": {label: K}, "tuned": [labels]}``, each
+    with at least two fixed-K labels and one tuned label in some env."""
+    found: dict[tuple[str, ...], dict[str, Any]] = {}
+    for env in _envs(groups):
+        by_key: dict[str, dict[str, Any]] = {}
+        for (label, e), runs in groups.items():
+            cfg = runs[0].config if e == env and runs else {}
+            rule = cfg.get("target", {}).get("rule") if cfg else None
+            if rule not in DROP_RULES:
+                continue
+            fam = by_key.setdefault(_family_key(cfg), {"fixed": {}, "tuned": set()})
+            if cfg.get("calibrator", {}).get("calibrate"):
+                fam["tuned"].add(label)
+            else:
+                fam["fixed"][label] = float(cfg["target"]["drop"])
+        for fam in by_key.values():
+            if len(fam["fixed"]) < 2 or not fam["tuned"]:
+                continue
+            key = tuple(sorted(fam["fixed"]))
+            merged = found.setdefault(key, {"fixed": dict(fam["fixed"]), "tuned": set()})
+            merged["tuned"] |= fam["tuned"]
+    out = []
+    for fam in found.values():
+        fixed = dict(sorted(fam["fixed"].items(), key=lambda kv: (kv[1], kv[0])))
+        out.append({"fixed": fixed, "tuned": sorted(fam["tuned"], key=_algo_key)})
+    return out
+
+
+def _paired(a: dict[Any, float], b: dict[Any, float], la: str, lb: str) -> dict[str, Any]:
+    """A − B over the seeds both have: summary, t-test p, how often A is ahead, verdict."""
+    seeds = sorted(set(a) & set(b), key=str)
+    diffs = [a[s] - b[s] for s in seeds]
+    s = stats.summarize(diffs)
+    t_p = stats.t_test_p(diffs)
+    return {
+        "seeds": seeds,
+        "diff": s.to_dict(),
+        "a_ahead": sum(d > 0 for d in diffs),
+        "t_test_p": t_p,
+        "verdict": verdict(s, la, lb, t_p),
+    }
+
+
+def env_table(
+    fam: dict[str, Any], env: str, groups: dict[tuple[str, str], list[Run]]
+) -> dict[str, Any] | None:
+    """One env of a family (see the module); None when the env has none of its runs."""
+    labels = [*fam["fixed"], *fam["tuned"]]
+    per: dict[str, dict[Any, float]] = {}
+    finals: dict[str, list[float]] = {}
+    for label in labels:
+        done = _finished(groups.get((label, env), []))
+        per[label] = {r.seed: _score(r) for r in done}
+        finals[label] = [float(r.eval["return_mean"][-1]) for r in done]
+    if not any(per.values()):
+        return None
+    variants = {
+        label: {
+            "drop": fam["fixed"].get(label),
+            "tuned": label in fam["tuned"],
+            "n_runs": len(groups.get((label, env), [])),
+            "score": stats.summarize(list(per[label].values())).to_dict(),
+            "final": stats.summarize(finals[label]).to_dict(),
+            "seeds": [{"seed": s, "score": v} for s, v in per[label].items()],
+        }
+        for label in labels
+    }
+    missing = [k for k in fam["fixed"] if not per[k]]
+    out: dict[str, Any] = {"variants": variants, "missing_fixed": missing}
+    if missing:
+        return out
+    means = {k: variants[k]["score"]["mean"] for k in fam["fixed"]}
+    best = max(means, key=lambda k: means[k])
+    worst = min(means, key=lambda k: means[k])
+    lo, hi = means[worst], means[best]
+    out.update(best=best, worst=worst, best_mean=hi, worst_mean=lo, gap=hi - lo)
+    for label in labels:
+        norm = {s: float(stats.min_max_normalize(v, lo, hi)) for s, v in per[label].items()}
+        variants[label]["normalized"] = stats.summarize(list(norm.values())).to_dict()
+        variants[label]["normalized_seeds"] = norm
+    out["tuned"] = {
+        t: {
+            "vs_best": _paired(per[t], per[best], t, best),
+            "vs_worst": _paired(per[t], per[worst], t, worst),
+        }
+        for t in fam["tuned"]
+    }
+    return out
+
+
+def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The family over the envs where every fixed K has finished runs (see the module)."""
+    full = {e: t for e, t in envs.items() if "best" in t}
+    best = {e: t["best"] for e, t in full.items()}
+    out: dict[str, Any] = {
+        "envs": sorted(full),
+        "best_by_env": best,
+        "winner_differs": len(set(best.values())) > 1 if len(best) > 1 else None,
+        "variants": {},
+        "improvement": {},
+    }
+    if not full:
+        return out
+    labels = [*fam["fixed"], *fam["tuned"]]
+    for label in labels:
+        norm = [full[e]["variants"][label].get("normalized_seeds", {}) for e in full]
+        if not all(norm):
+            continue
+        common = sorted(set.intersection(*(set(n) for n in norm)), key=str)
+        per_seed = [float(np.mean([n[s] for n in norm])) for s in common]
+        point, lo, hi = stats.stratified_interval(
+            [list(n.values()) for n in norm], stats.pooled_iqm
+        )
+        out["variants"][label] = {
+            "mean_normalized": stats.summarize(per_seed).to_dict(),
+            "mean_normalized_seeds": common,
+            "iqm_normalized": {"point": point, "ci_low": lo, "ci_high": hi},
+        }
+    for t in fam["tuned"]:
+        row = {}
+        for f in fam["fixed"]:
+            samples: list[list[float]] = []
+            for e in full:
+                samples.append([s["score"] for s in full[e]["variants"][t]["seeds"]])
+                samples.append([s["score"] for s in full[e]["variants"][f]["seeds"]])
+            if all(samples):
+                point, lo, hi = stats.stratified_interval(samples, stats.probability_of_improvement)
+                row[f] = {"point": point, "ci_low": lo, "ci_high": hi}
+        out["improvement"][t] = row
+    return out
+
+
+def drop_sweep(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]]:
+    """Every drop family of ``groups`` with its per-env and across-env tables (report.json's
+    ``drop_sweep``)."""
+    out = []
+    for fam in find_families(groups):
+        envs = {}
+        for env in _envs(groups):
+            t = env_table(fam, env, groups)
+            if t is not None:
+                envs[env] = t
+        out.append({**fam, "envs": envs, "across": across_envs(fam, envs)})
+    return out
+
+
+# ================================================================================== markdown
+def _k(fam: dict[str, Any], label: str) -> str:
+    k = fam["fixed"].get(label)
+    return label if k is None else f"{label} (K = {k:g})"
+
+
+def _interval(d: dict[str, Any], digits: int = 2) -> str:
+    if not math.isfinite(d.get("point") or math.nan):
+        return "—"
+    if not math.isfinite(d["ci_low"]):
+        return f"{d['point']:.{digits}f} (n<2)"
+    ci = f"[{d['ci_low']:.{digits}f}, {d['ci_high']:.{digits}f}]"
+    return f"{d['point']:.{digits}f} {ci}"
+
+
+def _summ(s: dict[str, Any], digits: int = 1, signed: bool = False) -> str:
+    if s["n"] == 0:
+        return "—"
+    fmt = f"+.{digits}f" if signed else f".{digits}f"
+    return f"{s['mean']:{fmt}} {_ci(s, fmt)}, n={s['n']}"
+
+
+def markdown(families: list[dict[str, Any]]) -> list[str]:
+    """report.md's section "Fixed K against tuned K" (nothing without a drop family)."""
+    lines: list[str] = []
+    for fam in families:
+        fixed = ", ".join(_k(fam, k) for k in fam["fixed"])
+        lines += [
+            "## Fixed K against tuned K",
+            "",
+            f"Fixed drop counts: {fixed}; tuned: {', '.join(fam['tuned'])} (every other config "
+            "field equal). Score of a run: the mean of its evaluation returns (area under the "
+            "curve per evaluation); finished runs only. Normalised score per env: (x − worst "
+            "fixed K) / (best fixed K − worst fixed K), so the best fixed K scores 1 and the "
+            "worst 0. The best fixed K is chosen on these same runs (an oracle with hindsight). "
+            "Verdicts: the `--pair` rule (interval excludes 0 and paired t-test p < 0.05, at "
+            "least 3 pairs).",
+            "",
+        ]
+        rows = []
+        for env, t in fam["envs"].items():
+            for label, v in t["variants"].items():
+                mark = ""
+                if t.get("best") == label:
+                    mark = " **best K**"
+                elif t.get("worst") == label:
+                    mark = " worst K"
+                norm = v.get("normalized")
+                rows.append(
+                    [
+                        env,
+                        _k(fam, label) + mark,
+                        _summ(v["score"]),
+                        _summ(v["final"]),
+                        _summ(norm, 2) if norm else "—",
+                    ]
+                )
+        head = ["env", "variant", "score (mean over evals)", "final return", "normalised"]
+        lines += _table(head, rows)
+        rows = []
+        for env, t in fam["envs"].items():
+            if "best" not in t:
+                missing = ", ".join(t["missing_fixed"])
+                rows.append([env, "—", f"no finished run of {missing} yet", "", ""])
+                continue
+            for tl, d in t["tuned"].items():
+                for which in ("vs_best", "vs_worst"):
+                    other = t["best" if which == "vs_best" else "worst"]
+                    p = d[which]
+                    rows.append(
+                        [
+                            env,
+                            f"{tl} − {other}",
+                            _summ(p["diff"], signed=True),
+                            f"{p['a_ahead']}/{len(p['seeds'])}",
+                            f"{p['verdict']} (t-test p {_num(p['t_test_p'], 3)})",
+                        ]
+                    )
+        lines += [
+            "Tuned against the best and the worst fixed K, paired on seeds (score units):",
+            "",
+            *_table(["env", "difference", "mean [95 % CI], n", "tuned ahead", "verdict"], rows),
+        ]
+        lines += _across_markdown(fam)
+    return lines
+
+
+def _across_markdown(fam: dict[str, Any]) -> list[str]:
+    a = fam["across"]
+    if not a["envs"]:
+        return ["No env has finished runs of every fixed K yet.", ""]
+    best = "; ".join(f"{e}: {_k(fam, k)}" for e, k in a["best_by_env"].items())
+    if a["winner_differs"] is None:
+        premise = "only one env is complete, so whether the best K differs is not known yet"
+    elif a["winner_differs"]:
+        premise = "the best fixed K differs between envs (the premise of the question holds)"
+    else:
+        premise = (
+            "the best fixed K is the same in every env: the premise that K must be tuned per "
+            "task does not hold on these envs"
+        )
+    lines = [f"Best fixed K per env: {best} — {premise}.", ""]
+    rows = []
+    for label, v in a["variants"].items():
+        mn = v["mean_normalized"]
+        rows.append([_k(fam, label), _summ(mn, 2), _interval(v["iqm_normalized"])])
+    lines += [
+        f"Across {len(a['envs'])} env(s) ({', '.join(a['envs'])}): mean normalised score per "
+        "seed over envs (CI over seeds), and the IQM of all (env, seed) normalised scores "
+        "(stratified bootstrap CI, runs resampled within each env):",
+        "",
+        *_table(
+            ["variant", "mean normalised [95 % CI], n seeds", "IQM normalised [95 % CI]"], rows
+        ),
+    ]
+    for t, row in a["improvement"].items():
+        cells = [f"{_k(fam, f)}: {_interval(d)}" for f, d in row.items()]
+        lines += [
+            f"Probability of improvement P({t} > fixed K), averaged over envs, stratified "
+            f"bootstrap 95 % CI: {'; '.join(cells)}.",
+            "",
+        ]
+    for t in fam["tuned"]:
+        v = a["variants"].get(t)
+        if v is None or v["mean_normalized"]["n"] == 0:
+            continue
+        m = v["mean_normalized"]
+        lines += [
+            f"In one line: {t} scores {m['mean']:.2f} {_ci(m, '.2f')} on the scale where the "
+            f"per-env best fixed K is 1 and the worst 0: {1 - m['mean']:.2f} of the best-to-"
+            f"worst gap below the best K chosen with hindsight, and {m['mean']:.2f} of it above "
+            "a wrongly chosen K.",
+            "",
+        ]
+    return lines
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+    return [*_md_table(header, rows), ""]

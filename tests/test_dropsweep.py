@@ -1,0 +1,189 @@
+"""``stqe report``'s fixed-K against tuned-K tables (stqe/experiments/dropsweep.py) on
+hand-made run directories whose numbers are worked out by hand below.
+
+Every run evaluates at 5000 and 10000 steps with the same return v, so its score (the mean
+over its evaluations) and its final return are v. Seeds 0, 1, 2:
+
+| env | aqe-k0 (K=0) | aqe-k2 (K=2) | aqe-k5 (K=5) | stqe (tuned) |
+|---|---|---|---|---|
+| Hopper-v5 | 100 110 120 | 200 210 220 | 300 310 320 | 290 300 330 |
+| HalfCheetah-v5 | 500 520 540 | 400 420 440 | 100 120 140 | 420 460 500 |
+
+Hopper: best K5 (mean 310), worst K0 (110), gap 200; stqe normalised .90 .95 1.10.
+HalfCheetah: best K0 (520), worst K5 (120), gap 400; stqe normalised .75 .85 .95.
+A SAC group (another config) and a lone fixed-K group of another N are not in the family.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from stqe.experiments import dropsweep, report, stats
+from stqe.experiments.runs import find_runs, group_runs, load_run
+from stqe.presets import make_config
+
+SCORES = {
+    "Hopper-v5": {
+        "aqe-k0": [100, 110, 120],
+        "aqe-k2": [200, 210, 220],
+        "aqe-k5": [300, 310, 320],
+        "stqe": [290, 300, 330],
+        "sac": [50, 60, 70],
+    },
+    "HalfCheetah-v5": {
+        "aqe-k0": [500, 520, 540],
+        "aqe-k2": [400, 420, 440],
+        "aqe-k5": [100, 120, 140],
+        "stqe": [420, 460, 500],
+        "sac": [50, 60, 70],
+    },
+}
+PRESET = {
+    "aqe-k0": ("aqe", 0),
+    "aqe-k2": ("aqe", 2),
+    "aqe-k5": ("aqe", 5),
+    "aqe-n5": ("aqe", 3),
+    "stqe": ("stqe", None),
+}
+
+
+def _run(root: Path, label: str, env: str, seed: int, value: float, **over: Any) -> None:
+    algo, drop = PRESET.get(label, (label, None))
+    extra = {"drop": drop} if drop is not None else {}
+    cfg = make_config(algo, env, seed=seed, steps=10_000, eval_every=5000, **extra, **over)
+    if label != algo:
+        cfg.run.label = label
+    d = root / label / env / f"s{seed}"
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps(cfg.to_dict()))
+    with open(d / "eval.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["env_step", "return_mean"])
+        w.writerows([[5000, value], [10_000, value]])
+    (d / "status.json").write_text(
+        json.dumps({"status": "finished", "env_step": 10_000, "steps": 10_000})
+    )
+    if cfg.calibrator.calibrate:  # calibration rows for Fig. 12
+        with open(d / "calibration.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["env_step", "knob_after", "drop", "bias_normalized"])
+            w.writerows(
+                [[5200 + 1000 * i, 5 - 0.5 * i + seed, int(5 - 0.5 * i), 0.1] for i in range(4)]
+            )
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("grid")
+    for env, by_label in SCORES.items():
+        for label, values in by_label.items():
+            for seed, v in enumerate(values):
+                _run(root, label, env, seed, v)
+    # a lone fixed-K group with another N: a family of one fixed K, so not reported
+    _run(root, "aqe-n5", "Hopper-v5", 0, 1.0, ensemble_size=5)
+    return root
+
+
+@pytest.fixture(scope="module")
+def fams(grid: Path) -> list[dict[str, Any]]:
+    return dropsweep.drop_sweep(group_runs([load_run(p) for p in find_runs([grid])]))
+
+
+def test_the_family_is_found_from_configs_not_labels(fams: list[dict[str, Any]]) -> None:
+    assert len(fams) == 1
+    assert fams[0]["fixed"] == {"aqe-k0": 0.0, "aqe-k2": 2.0, "aqe-k5": 5.0}
+    assert fams[0]["tuned"] == ["stqe"]
+
+
+def test_best_and_worst_fixed_k_per_env(fams: list[dict[str, Any]]) -> None:
+    hop, chee = fams[0]["envs"]["Hopper-v5"], fams[0]["envs"]["HalfCheetah-v5"]
+    assert (hop["best"], hop["worst"], hop["gap"]) == ("aqe-k5", "aqe-k0", pytest.approx(200))
+    assert (chee["best"], chee["worst"], chee["gap"]) == ("aqe-k0", "aqe-k5", pytest.approx(400))
+    assert hop["variants"]["stqe"]["score"]["mean"] == pytest.approx(920 / 3)
+    norm = hop["variants"]["stqe"]["normalized"]["values"]
+    assert norm == pytest.approx([0.90, 0.95, 1.10])
+    assert chee["variants"]["stqe"]["normalized"]["mean"] == pytest.approx(0.85)
+    assert chee["variants"]["aqe-k0"]["normalized"]["mean"] == pytest.approx(1.0)
+    assert chee["variants"]["aqe-k5"]["normalized"]["mean"] == pytest.approx(0.0)
+
+
+def test_tuned_against_best_and_worst_paired_on_seeds(fams: list[dict[str, Any]]) -> None:
+    hop = fams[0]["envs"]["Hopper-v5"]["tuned"]["stqe"]
+    assert hop["vs_best"]["diff"]["values"] == pytest.approx([-10, -10, 10])
+    assert hop["vs_best"]["a_ahead"] == 1
+    assert hop["vs_best"]["verdict"] == "tied"
+    assert hop["vs_worst"]["diff"]["mean"] == pytest.approx(590 / 3)
+    assert hop["vs_worst"]["verdict"] == "stqe better"  # p of t-test on 190, 190, 210 < 0.05
+    chee = fams[0]["envs"]["HalfCheetah-v5"]["tuned"]["stqe"]
+    assert chee["vs_best"]["diff"]["values"] == pytest.approx([-80, -60, -40])
+    assert chee["vs_best"]["verdict"] == "aqe-k0 better"
+
+
+def test_across_envs_normalised_scores_iqm_and_improvement(fams: list[dict[str, Any]]) -> None:
+    a = fams[0]["across"]
+    assert a["best_by_env"] == {"HalfCheetah-v5": "aqe-k0", "Hopper-v5": "aqe-k5"}
+    assert a["winner_differs"] is True
+    mn = a["variants"]["stqe"]["mean_normalized"]
+    # per seed the mean over the two envs: (.90 + .75)/2, (.95 + .85)/2, (1.10 + .95)/2
+    assert mn["values"] == pytest.approx([0.825, 0.90, 1.025])
+    # pooled (.75 .85 .90 .95 .95 1.10), one value cut from each end: (.85+.90+.95+.95)/4
+    iqm = a["variants"]["stqe"]["iqm_normalized"]
+    assert iqm["point"] == pytest.approx(0.9125)
+    assert iqm["ci_low"] <= iqm["point"] <= iqm["ci_high"]
+    # P(stqe > K5): Hopper 3.5/9 (290 < all; 300 ties 300; 330 > all), HalfCheetah 1
+    poi = a["improvement"]["stqe"]
+    assert poi["aqe-k5"]["point"] == pytest.approx((3.5 / 9 + 1) / 2)
+    # P(stqe > K0): Hopper 1, HalfCheetah 0.5/9 (500 ties 500, the rest below)
+    assert poi["aqe-k0"]["point"] == pytest.approx((1 + 0.5 / 9) / 2)
+    assert poi["aqe-k0"]["ci_low"] <= poi["aqe-k0"]["point"] <= poi["aqe-k0"]["ci_high"]
+
+
+def test_the_estimators_by_hand() -> None:
+    x = [np.array([1.0, 2, 3]), np.array([0.0, 0.5, 4, 5])]
+    assert float(stats.pooled_iqm(*x)) == pytest.approx(2.1)  # (.5 + 1 + 2 + 3 + 4)/5
+    assert float(
+        stats.probability_of_improvement(np.array([1.0, 2]), np.array([1.0, 0]))
+    ) == pytest.approx(3.5 / 4)
+    point, lo, hi = stats.stratified_interval([[1.0, 1.0], [1.0, 1.0]], stats.pooled_iqm)
+    assert point == lo == hi == 1.0  # no spread, no interval width
+    _, lo, hi = stats.stratified_interval([[1.0], [2.0, 3.0]], stats.pooled_iqm)
+    assert np.isnan(lo) and np.isnan(hi)  # a stratum of one run: no interval
+
+
+def test_the_stratified_interval_resamples_within_each_stratum() -> None:
+    """A stratified bootstrap never moves runs between strata: with stratum A all 0 and B all
+    1, every resample's pooled mean is exactly 0.5 (an unstratified one would vary)."""
+
+    def mean(*xs: np.ndarray, axis: int = -1) -> np.ndarray:
+        return np.mean(np.concatenate(xs, axis=axis), axis=axis)
+
+    point, lo, hi = stats.stratified_interval([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], mean)
+    assert point == lo == hi == pytest.approx(0.5)
+
+
+def test_report_has_the_section_and_fig12(grid: Path, tmp_path: Path) -> None:
+    md = report.write_report([grid], tmp_path / "rep", command="stqe report grid")
+    text = md.read_text()
+    assert "## Fixed K against tuned K" in text
+    assert "the best fixed K differs between envs" in text
+    assert "| Hopper-v5 | stqe − aqe-k0 | +196.7" in text
+    assert (tmp_path / "rep" / "fig12_drop_by_env.png").read_bytes()[:4] == b"\x89PNG"
+    assert "fig12_drop_by_env.png" in text
+    data = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert data["drop_sweep"][0]["across"]["winner_differs"] is True
+
+
+def test_same_winner_everywhere_is_said_plainly(tmp_path: Path) -> None:
+    for env in ("Hopper-v5", "HalfCheetah-v5"):
+        for label, values in (("aqe-k0", [1, 2]), ("aqe-k2", [5, 6]), ("stqe", [4, 5])):
+            for seed, v in enumerate(values):
+                _run(tmp_path, label, env, seed, v)
+    groups = group_runs([load_run(p) for p in find_runs([tmp_path])])
+    lines = "\n".join(dropsweep.markdown(dropsweep.drop_sweep(groups)))
+    assert "the best fixed K is the same in every env" in lines
