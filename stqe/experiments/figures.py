@@ -141,8 +141,15 @@ def zoom_from_data(
         if late:
             low, high = min(late), max(late)
             base = min(base, low - 0.1 * max(high - low, 1.0))
-        out[env] = base if math.isfinite(base) else -300.0
+        out[env] = _nice_floor(base) if math.isfinite(base) else -300.0
     return out
+
+
+def _nice_floor(x: float) -> float:
+    """``x`` rounded down to two significant digits (at least to whole units): 96.39 → 96,
+    −5.36 → −6, 1937 → 1900, −300 → −300."""
+    step = 10.0 ** max(0, math.floor(math.log10(max(abs(x), 1.0))) - 1)
+    return float(math.floor(x / step) * step)
 
 
 def fig_learning_curves(
