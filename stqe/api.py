@@ -15,6 +15,7 @@ from stqe.config import Config, as_int
 from stqe.envs import EnvSpec, env_name, is_registered
 from stqe.errors import StqeError
 from stqe.presets import make_config
+from stqe.rundir import check_file_env
 from stqe.trainer import Trainer, load_agent_state
 
 
@@ -136,6 +137,8 @@ class Algorithm:
                 f"with {_title(cfg.algo)}.load or stqe.load"
             )
         source = data.get("env_source", "id")
+        if env is None and source == "id":
+            check_file_env(cfg.run.env, file)  # files are data: no module:Name import
         if env is None and (source != "id" or not is_registered(cfg.run.env)):
             raise StqeError(
                 f"'{file}' was trained on a user-supplied environment ({cfg.run.env}); pass "

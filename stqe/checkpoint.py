@@ -26,10 +26,10 @@ import numpy as np
 import torch
 
 from stqe.errors import StqeError
+from stqe.rundir import CHECKPOINT_FILE, MODEL_FILE
 
 MODEL_FORMAT = "stqe-model-v2"
 CHECKPOINT_FORMAT = "stqe-checkpoint-v1"
-MODEL_FILE, CHECKPOINT_FILE = "model.pt", "checkpoint.pt"
 _LEGACY = {"stqe-model-v1"}
 
 
@@ -144,7 +144,60 @@ def load_file(path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:
         raise StqeError(f"'{p}' was written by stqe 0.1 in an older format; retrain or re-save it")
     if fmt not in (MODEL_FORMAT, CHECKPOINT_FORMAT):
         raise StqeError(f"'{p}' is not an stqe model or checkpoint file")
+    check_keys(p, data)
     return p, data
+
+
+#: The keys of each file format and their types (docs/checkpoints.md).
+_KEYS: dict[str, dict[str, type | tuple[type, ...]]] = {
+    MODEL_FORMAT: {"config": dict, "obs_dim": int, "act_dim": int, "agent": dict},
+    CHECKPOINT_FORMAT: {
+        "config": dict,
+        "obs_dim": int,
+        "act_dim": int,
+        "agent": dict,
+        "counters": dict,
+        "rng": dict,
+        "replay": dict,
+        "log_rows": dict,
+    },
+}
+_COUNTERS = ("env_step", "episodes", "evals")
+
+
+def check_keys(p: Path, data: dict[str, Any]) -> None:
+    """Files are data: a file with a valid format tag but a missing or mistyped key is refused
+    with one line naming the file and the key (before any of it is used)."""
+    from stqe.config import Config
+
+    def bad(key: str, want: str, value: Any = None, missing: bool = False) -> StqeError:
+        got = "it is missing" if missing else f"got {type(value).__name__}"
+        return StqeError(f"'{p}' is damaged: key '{key}' must be {want}, {got}")
+
+    for key, typ in _KEYS[data["format"]].items():
+        if key not in data:
+            raise bad(key, f"a {_name(typ)}", missing=True)
+        value = data[key]
+        if isinstance(value, bool) or not isinstance(value, typ):
+            raise bad(key, f"a {_name(typ)}", value)
+    if data["format"] == CHECKPOINT_FORMAT:
+        for key in _COUNTERS:
+            value = data["counters"].get(key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise bad(
+                    f"counters.{key}", "a non-negative integer", value, key not in data["counters"]
+                )
+    source = data.get("env_source", "id")
+    if source not in ("id", "instance", "factory"):
+        raise bad("env_source", "'id', 'instance' or 'factory'", source)
+    try:
+        Config.from_dict(data["config"])
+    except StqeError as exc:
+        raise StqeError(f"'{p}' is damaged: key 'config': {exc}") from None
+
+
+def _name(typ: type | tuple[type, ...]) -> str:
+    return {dict: "dict", int: "integer"}.get(typ, str(typ))  # type: ignore[call-overload]
 
 
 def _first_unsafe(text: str) -> str:

@@ -97,7 +97,14 @@ def build_parser(algo: str = "stqe", env: str = "Pendulum-v1") -> argparse.Argum
         default=None,
         help="continue RUN_DIR from its checkpoint.pt to its configured --steps (or a larger "
         "--steps N); several RUN_DIRs (the seeds of one --seeds run) continue together; only "
-        "--steps, --device, --threads and --no-progress may be given with it",
+        "--steps, --device, --threads, --no-progress, --restart (and --env, to confirm a "
+        "module:Name env id) may be given with it; a finished run is never changed",
+    )
+    t.add_argument(
+        "--restart",
+        action="store_true",
+        help="with --resume RUN_DIR: delete the run's logs, model.pt and checkpoint.pt and train "
+        "it again from step 0 with its config.json (the only way to retrain a finished run)",
     )
     for sec, typ in SECTIONS.items():
         g = t.add_argument_group(
@@ -164,7 +171,7 @@ def _check_name(name: str) -> str:
 
 
 #: Flags that may accompany --resume (everything else is fixed by the run's config).
-RESUME_FLAGS = {"steps", "device", "threads"}
+RESUME_FLAGS = {"steps", "device", "threads", "env"}
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -173,6 +180,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     fields = {f.name for typ in SECTIONS.values() for f in dataclasses.fields(typ)}
     overrides = {k: v for k, v in vars(args).items() if k in fields}
+    if args.restart and args.resume is None:
+        raise StqeError("--restart goes with --resume RUN_DIR (it retrains that run from step 0)")
     if args.resume is not None:
         if args.seeds is not None:
             raise StqeError("--seeds cannot be given with --resume: list the run directories")
@@ -223,34 +232,45 @@ def _train_seeds(args: argparse.Namespace, algo: str, overrides: dict[str, Any])
 
 
 def _resume_group(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
-    """--resume DIR DIR ...: the seeds of one group continue together from their checkpoints."""
-    from stqe.checkpoint import CHECKPOINT_FILE
+    """--resume DIR DIR ...: the seeds of one group continue together from their checkpoints.
+    Every run is checked (and every checkpoint loaded) before any file is written."""
     from stqe.multiseed import SeedGroupTrainer
-    from stqe.status import read_status
 
     _check_resume_flags(args, overrides)
+    if args.restart:
+        raise StqeError("--restart takes one run directory: restart the runs one by one")
     dirs = [Path(d) for d in args.resume]
+    seen: set[Path] = set()
     for d in dirs:
-        if not (d / CHECKPOINT_FILE).is_file():
+        key = d.resolve()
+        if key in seen:
+            raise StqeError(f"'{d}' is listed twice in --resume; list each run directory once")
+        seen.add(key)
+    decisions = [_decide(d, overrides) for d in dirs]
+    for d, dec in zip(dirs, decisions, strict=True):
+        if dec.action in ("restart", "skip") and not dec.facts.checkpoint:
             raise StqeError(
                 f"'{d}' has no checkpoint.pt; resume it alone with `stqe train --resume {d}`"
             )
-        if (read_status(d) or {}).get("status") == "running":
-            raise StqeError(f"'{d}' is still running in another process (status.json)")
+    if all(dec.action == "skip" for dec in decisions):
+        step = min(dec.facts.env_step for dec in decisions)
+        print(f"stqe: the runs are at env step {step} already; nothing to do")
+        return 0
     trainers = []
     try:
         for d in dirs:
             trainers.append(_resumed(d, overrides))
+        steps = overrides.get("steps")
+        for t in trainers:  # in memory only: checked as a group before anything is written
+            t.continue_to(steps, write=False)
         group = SeedGroupTrainer(trainers)
+        for t in trainers:
+            t.continue_to(steps)
     except BaseException:
         for t in trainers:
             t.close()
         raise
     steps = trainers[0].cfg.run.steps
-    if group.env_step >= steps:
-        group.close()
-        print(f"stqe: the runs are at env step {group.env_step} already; nothing to do")
-        return 0
     print(
         f"stqe: resuming {len(trainers)} seeds at env step {group.env_step} -> {steps} steps",
         file=sys.stderr,
@@ -268,47 +288,58 @@ def _check_resume_flags(args: argparse.Namespace, overrides: dict[str, Any]) -> 
         )
 
 
-def _resumed(run_dir: Path, overrides: dict[str, Any]) -> Any:
-    """``Trainer.resume`` of ``run_dir`` with the command's --threads and --steps (a new
-    --steps is written to its config.json)."""
-    from stqe.checkpoint import save_json
-    from stqe.trainer import Trainer, prepare_run_dir
+def _decide(run_dir: Path, overrides: dict[str, Any], restart: bool = False) -> Any:
+    """The run-directory decision for ``--resume run_dir`` (stqe/rundir.py), reading only;
+    a busy or refused run is a StqeError here."""
+    from stqe.rundir import CONFIG_FILE, decide, gather, read_config
 
-    trainer = Trainer.resume(run_dir, device=overrides.get("device"))
-    cfg = trainer.cfg
-    if "threads" in overrides:
-        cfg.run.threads = overrides["threads"]
-    steps = overrides.get("steps", cfg.run.steps)
-    if steps < trainer.env_step:
-        trainer.close()
+    if not (run_dir / CONFIG_FILE).is_file():
+        raise StqeError(f"'{run_dir}' is not a run directory (no config.json) to resume")
+    dec = decide(gather(run_dir, overrides.get("steps"), restart=restart))
+    if dec.action == "busy":
+        raise StqeError(f"'{run_dir}' is still running in another process (status.json)")
+    if dec.action == "refuse":
+        raise StqeError(dec.reason)
+    env = overrides.get("env")
+    run_env = read_config(run_dir / CONFIG_FILE).get("run", {}).get("env")
+    if env is not None and env != run_env:
         raise StqeError(
-            f"--steps {steps} is below the checkpoint's env step {trainer.env_step} in "
-            f"{run_dir}; give a larger --steps"
+            f"--env {env} is not the env of {run_dir} ({run_env}); with --resume, --env only "
+            "confirms the run's own module:Name id"
         )
-    if steps != cfg.run.steps:
-        cfg.run.steps = steps
-        save_json(cfg.to_dict(), prepare_run_dir(run_dir) / "config.json")
-    return trainer
+    return dec
+
+
+def _resumed(run_dir: Path, overrides: dict[str, Any]) -> Any:
+    """``Trainer.resume`` of ``run_dir`` with the command's --device and --threads (checked
+    against config.json; nothing written yet: ``continue_to`` records a new --steps)."""
+    from stqe.trainer import Trainer
+
+    return Trainer.resume(
+        run_dir,
+        env=overrides.get("env"),
+        device=overrides.get("device"),
+        threads=overrides.get("threads"),
+    )
 
 
 def _resume(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
-    from stqe.checkpoint import CHECKPOINT_FILE
-    from stqe.status import read_status
-
     run_dir = Path(args.resume)
     _check_resume_flags(args, overrides)
-    if not (run_dir / "config.json").is_file():
-        raise StqeError(f"'{run_dir}' is not a run directory (no config.json) to resume")
-    status = read_status(run_dir) or {}
-    if status.get("status") == "running":
-        raise StqeError(f"'{run_dir}' is still running in another process (status.json)")
-    if not (run_dir / CHECKPOINT_FILE).is_file():
-        return _restart(args, run_dir, overrides)
-    trainer = _resumed(run_dir, overrides)
-    cfg, steps = trainer.cfg, trainer.cfg.run.steps
-    if trainer.env_step >= steps and status.get("status") == "finished":
-        print(f"stqe: {run_dir} already finished at env step {trainer.env_step}; nothing to do")
+    dec = _decide(run_dir, overrides, args.restart)
+    if dec.action == "skip":
+        print(f"stqe: {run_dir} already finished at env step {dec.facts.env_step}; nothing to do")
         return 0
+    if dec.action == "restart":
+        why = dec.reason if dec.reason.startswith("'") else f"{run_dir} {dec.reason}"
+        return _restart(args, run_dir, overrides, why)
+    trainer = _resumed(run_dir, overrides)
+    try:
+        steps = trainer.continue_to(overrides.get("steps"))
+    except BaseException:
+        trainer.close()
+        raise
+    cfg = trainer.cfg
     print(
         f"stqe: resuming {cfg.algo} on {cfg.run.env} at env step {trainer.env_step} (checkpoint) "
         f"-> {steps} steps in {run_dir}",
@@ -317,26 +348,20 @@ def _resume(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     return _run(trainer, steps, args.no_progress)
 
 
-def _restart(args: argparse.Namespace, run_dir: Path, overrides: dict[str, Any]) -> int:
-    """--resume of a run killed before its first checkpoint: start it again, same config."""
-    import json
+def _restart(args: argparse.Namespace, run_dir: Path, overrides: dict[str, Any], why: str) -> int:
+    """Start ``run_dir`` again from step 0 with its config.json (and --steps, --device,
+    --threads): everything is checked before its old outputs are deleted."""
+    from stqe.config import Config, apply_overrides
+    from stqe.rundir import CONFIG_FILE, check_file_env, read_config
+    from stqe.trainer import Trainer
 
-    from stqe.config import Config, check_run_length
-    from stqe.trainer import Trainer, clear_run_dir
-
-    try:
-        cfg = Config.from_dict(json.loads((run_dir / "config.json").read_text()))
-    except ValueError as exc:
-        raise StqeError(f"'{run_dir / 'config.json'}' is not a valid config ({exc})") from None
-    for k, v in overrides.items():
-        setattr(cfg.run, k, v)
-    check_run_length(cfg)
-    clear_run_dir(run_dir)
-    print(
-        f"stqe: {run_dir} has no checkpoint yet; starting it again from step 0",
-        file=sys.stderr,
-    )
-    return _run(Trainer(cfg, run_dir=run_dir), cfg.run.steps, args.no_progress)
+    cfg = Config.from_dict(read_config(run_dir / CONFIG_FILE))
+    apply_overrides(cfg, {k: v for k, v in overrides.items() if k != "env"})
+    if "env" not in overrides:
+        check_file_env(cfg.run.env, run_dir / CONFIG_FILE)
+    trainer = Trainer(cfg, run_dir=run_dir, check_length=True, replace=True)
+    print(f"stqe: {why}", file=sys.stderr)
+    return _run(trainer, cfg.run.steps, args.no_progress)
 
 
 def _run(runner: Any, end: int, no_progress: bool) -> int:

@@ -207,10 +207,28 @@ def env_source(env: EnvSpec) -> str:
     return "instance" if isinstance(env, gym.Env) else "factory"
 
 
+def import_env_module(env_id: str) -> str:
+    """For a ``module:Name-v0`` id the user gave: import its module (which registers the env)
+    and return ``Name-v0``; a module that does not import is a StqeError naming it. Never call
+    this with an id read from a file (stqe.rundir.check_file_env)."""
+    import importlib
+
+    module, _, name = env_id.partition(":")
+    try:
+        importlib.import_module(module)
+    except Exception as exc:
+        raise StqeError(
+            f"environment '{env_id}': its module '{module}' does not import "
+            f"({type(exc).__name__}: {' '.join(str(exc).split())[:200]})"
+        ) from None
+    return name
+
+
 def is_registered(env_id: str) -> bool:
-    """Whether ``gym.make(env_id)`` can find the id (``module:Name-v0`` ids import a module)."""
+    """Whether ``gym.make(env_id)`` can find the id; a ``module:Name-v0`` id (given by the
+    user) imports its module first, and a module that does not import is a StqeError."""
     if ":" in env_id:
-        return True
+        env_id = import_env_module(env_id)
     try:
         gym.spec(env_id)
     except gym.error.Error:

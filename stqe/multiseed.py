@@ -35,6 +35,23 @@ from stqe.nn.mixed import affine
 from stqe.replay import Batch, ReplayBuffer
 
 _ADAM_STATE = ("exp_avg", "exp_avg_sq")
+_COMPILE = (
+    "compile is not supported with several seeds in one process yet; drop --compile "
+    "or train the seeds one by one"
+)
+
+
+def _first_difference(a: dict[str, Any], b: dict[str, Any]) -> tuple[str, Any, Any]:
+    """The first field (flat name) in which config dicts ``a`` and ``b`` differ."""
+    for key in a:
+        va, vb = a[key], b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            for k in va:
+                if va[k] != vb.get(k):
+                    return k, va[k], vb.get(k)
+        elif va != vb:
+            return key, va, vb
+    return "config", a, b
 
 
 def _config_without_seed(agent: Agent) -> dict[str, Any]:
@@ -100,21 +117,26 @@ _DISCRETE = (
 )
 
 
-def check_group(agents: list[Agent]) -> None:
-    """The agents can form a group: one config but the seed, no ``compile``."""
+def check_group(agents: list[Agent], names: Sequence[str] | None = None) -> None:
+    """The agents can form a group: one config but the seed, no ``compile``; a difference
+    names the field and the runs (``names``: the run directories)."""
     if not agents:
         raise StqeError("a seed group needs at least one agent")
     a0 = agents[0]
-    for a in agents[1:]:
-        if _config_without_seed(a) != _config_without_seed(a0):
-            raise StqeError("the runs of a seed group must share one config but the seed")
+    names = list(names) if names is not None else [f"run {i}" for i in range(len(agents))]
+    base = _config_without_seed(a0)
+    for name, a in zip(names[1:], agents[1:], strict=True):
+        mine = _config_without_seed(a)
+        if mine != base:
+            key, ours, theirs = _first_difference(mine, base)
+            raise StqeError(
+                f"the runs of a seed group must share one config but the seed: {name} has "
+                f"{key}={ours!r}, {names[0]} has {key}={theirs!r}"
+            )
     if a0.discrete:
         raise StqeError(_DISCRETE)
     if a0.cfg.optim.compile:
-        raise StqeError(
-            "compile is not supported with several seeds in one process yet; drop --compile "
-            "or train the seeds one by one"
-        )
+        raise StqeError(_COMPILE)
 
 
 class SeedGroup:
@@ -266,7 +288,7 @@ class SeedGroupTrainer:
     from any set of checkpoints continues as the uninterrupted runs would."""
 
     def __init__(self, trainers: list[Any]) -> None:
-        check_group([t.agent for t in trainers])
+        check_group([t.agent for t in trainers], [f"'{t.run_dir}'" for t in trainers])
         self.trainers = trainers
         self.group: SeedGroup | None = None
 
@@ -320,12 +342,15 @@ def seed_group(
     from stqe.presets import make_config
     from stqe.trainer import Trainer
 
-    if spaces_of(env).discrete:  # refuse a Discrete env before any run directory is made
+    # refuse what check_group would refuse before any run directory is made
+    cfgs = [make_config(algo, env, **overrides, seed=seed) for seed in seeds]
+    if spaces_of(env).discrete:
         raise StqeError(_DISCRETE)
+    if cfgs and cfgs[0].optim.compile:
+        raise StqeError(_COMPILE)
     trainers: list[Trainer] = []
     try:
-        for seed in seeds:
-            cfg = make_config(algo, env, **overrides, seed=seed)
+        for seed, cfg in zip(seeds, cfgs, strict=True):
             name = f"{algo}_{cfg.run.env.replace('/', '-')}_s{seed}"
             trainers.append(Trainer(cfg, run_dir=run_dir(name, seed), check_length=True))
         return SeedGroupTrainer(trainers)

@@ -40,7 +40,10 @@ def write_status(run_dir: Path, **fields: Any) -> dict[str, Any]:
     from stqe.checkpoint import save_json
 
     path = Path(run_dir) / STATUS_FILE
-    current = _read_raw(path) or {}
+    try:
+        current = _read_raw(path) or {}
+    except StqeError:  # the run owns its status: a damaged one is written afresh
+        current = {}
     current.update(fields)
     if current.get("status") not in STATES:
         raise ValueError(f"status must be one of {STATES}, got {current.get('status')!r}")
@@ -66,11 +69,15 @@ def _read_raw(path: Path) -> dict[str, Any] | None:
     if not path.exists():
         return None
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise StqeError(f"'{path}' is not a readable status file ({exc})") from None
     if not isinstance(data, dict):
         raise StqeError(f"'{path}' is not a status file (expected a JSON object)")
+    if data.get("status") not in STATES:
+        raise StqeError(
+            f"'{path}': status must be one of {', '.join(STATES)}, got {data.get('status')!r}"
+        )
     return data
 
 
@@ -116,7 +123,11 @@ def is_locked(run_dir: Path) -> bool:
     path = Path(run_dir) / LOCK_FILE
     if fcntl is None or not path.exists():
         return False
-    with open(path, "a+") as fh:
+    try:  # read-only: reading a status never writes (flock works on any descriptor)
+        fh = open(path, "rb")  # noqa: SIM115 - closed below
+    except OSError:
+        return False  # unreadable: no process of this user can hold it either
+    with fh:
         try:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:

@@ -61,6 +61,7 @@ from stqe.errors import StqeError
 from stqe.evaluation import bias_probe, episode_cap, evaluate
 from stqe.logger import RunLogger
 from stqe.replay import ReplayBuffer
+from stqe.rundir import holds_outputs, read_config, resume_config
 from stqe.runtime import configure_cpu, resolve_precision
 from stqe.seeding import ProbeStreams, bitgen_state, eval_seeds, set_bitgen_state
 from stqe.status import STATUS_FILE, RunLock, read_status, write_status
@@ -115,14 +116,7 @@ def prepare_run_dir(path: Path) -> Path:
 
 def holds_run(path: Path) -> bool:
     """Whether ``path`` already holds (part of) a run: status, checkpoint, model or log rows."""
-    if not path.is_dir():
-        return False
-    if any((path / f).exists() for f in (STATUS_FILE, CHECKPOINT_FILE, MODEL_FILE)):
-        return True
-    return any(
-        (path / f"{n}.csv").is_file() and (path / f"{n}.csv").stat().st_size > 0
-        for n in ("train", "eval", "calibration")
-    )
+    return holds_outputs(path)
 
 
 def seed_everything(seed: int) -> None:
@@ -205,9 +199,12 @@ class Trainer:
         tensorboard: bool = True,
         _checkpoint: dict[str, Any] | None = None,
         check_length: bool = False,
+        replace: bool = False,
     ) -> None:
         """``check_length``: also refuse a run whose ``steps`` end inside the warm-up (the CLI,
-        where the run's total is known; ``learn(n)`` of the API only warns)."""
+        where the run's total is known; ``learn(n)`` of the API only warns). ``replace``: a
+        restart: the run directory's outputs are deleted, but only once everything else (env,
+        config, memory, writability, the lock) has been checked."""
         self.cfg = cfg
         r = cfg.run
         spec = r.env if env is None else env
@@ -226,7 +223,7 @@ class Trainer:
             check_run_length(cfg)
         resumed = _checkpoint is not None
         run_dir = Path(run_dir) if run_dir is not None else None
-        if run_dir is not None and not resumed and holds_run(run_dir):
+        if run_dir is not None and not resumed and not replace and holds_run(run_dir):
             st = read_status(run_dir)
             state = f" (status: {st['status']})" if st else ""
             raise StqeError(
@@ -259,6 +256,8 @@ class Trainer:
         if run_dir is not None and not resumed:
             prepare_run_dir(run_dir)
             self._lock = RunLock(run_dir)
+            if replace:  # everything above passed: only now are the old outputs deleted
+                clear_run_dir(run_dir, checkpoint=True)
             save_json(cfg.to_dict(), run_dir / "config.json")
         self.env_step = 0
         self.episodes = 0
@@ -292,20 +291,39 @@ class Trainer:
         env: EnvSpec | None = None,
         device: str | None = None,
         tensorboard: bool = True,
+        threads: int | None = None,
     ) -> Trainer:
-        """Rebuild a run from its ``checkpoint.pt`` (a run directory or the file itself)."""
+        """Rebuild a run from its ``checkpoint.pt`` (a run directory or the file itself),
+        checked against the run's config.json (:func:`stqe.rundir.resume_config`); writes
+        nothing (:meth:`continue_to` records a new total)."""
         file, data = load_file(Path(path) / CHECKPOINT_FILE if Path(path).is_dir() else path)
         if data.get("format") != CHECKPOINT_FORMAT:
             raise StqeError(f"'{file}' is a model file, not a checkpoint; it cannot be resumed")
-        cfg = Config.from_dict(data["config"])
-        if device is not None:
-            cfg.run.device = device
         if env is None and data.get("env_source", "id") != "id":
             raise StqeError(
-                f"'{file}' was trained on a user-supplied environment ({cfg.run.env}); "
-                "pass the same env to stqe.load(path, env=...) to resume it"
+                f"'{file}' was trained on a user-supplied environment "
+                f"({data['config'].get('run', {}).get('env')}); pass the same env to "
+                "stqe.load(path, env=...) to resume it"
             )
+        cfg = resume_config(file, data["config"], device, threads, user_env=env is not None)
         return cls(cfg, env, file.parent, tensorboard, _checkpoint=data)
+
+    def continue_to(self, steps: int | None = None, write: bool = True) -> int:
+        """Set the resumed run's total to ``steps`` (default: its config's) and, with ``write``,
+        record it (and the threads, the device) in config.json when they changed; returns the
+        total."""
+        steps = self.cfg.run.steps if steps is None else steps
+        if steps < self.env_step:
+            raise StqeError(
+                f"steps={steps} is below the checkpoint's env step {self.env_step} in "
+                f"{self.run_dir}; give a larger --steps"
+            )
+        self.cfg.run.steps = steps
+        if write and self.run_dir is not None:
+            path = self.run_dir / "config.json"
+            if not path.is_file() or read_config(path) != self.cfg.to_dict():
+                save_json(self.cfg.to_dict(), prepare_run_dir(self.run_dir) / "config.json")
+        return steps
 
     # -------------------------------------------------------------------------------- the loop
     def learn(self, steps: int, progress_bar: bool = False, callback: Any = None) -> None:
@@ -747,11 +765,13 @@ def run_loop(
         raise RunInterrupted(stopped, lead.env_step, lead.checkpoint_step)
 
 
-def clear_run_dir(run_dir: Path) -> None:
-    """Remove a run's outputs but its config.json (a restart of a run with no checkpoint)."""
+def clear_run_dir(run_dir: Path, checkpoint: bool = False) -> None:
+    """Remove a run's outputs but its config.json (and its checkpoint.pt unless
+    ``checkpoint``): a restart from step 0."""
     import shutil
 
-    for name in ("train.csv", "eval.csv", "calibration.csv", STATUS_FILE, MODEL_FILE, ERROR_LOG):
+    names = ["train.csv", "eval.csv", "calibration.csv", STATUS_FILE, MODEL_FILE, ERROR_LOG]
+    for name in names + ([CHECKPOINT_FILE] if checkpoint else []):
         (run_dir / name).unlink(missing_ok=True)
     for name in ("tb", "plots"):
         shutil.rmtree(run_dir / name, ignore_errors=True)

@@ -753,18 +753,19 @@ def test_full_disk_on_resume_through_the_cli(
 ) -> None:
     # No patching: `--resume` of a run with no checkpoint restarts it in place, and the
     # writability probe RUN/.write-test (a plain write, not an atomic rename) hits the kernel's
-    # ENOSPC.
+    # ENOSPC. The restart checks everything before it says so or deletes anything: one line.
     run = tmp_path / "run"
     _hand_made_run(run)
     (run / ".write-test").symlink_to("/dev/full")
+    config = (run / "config.json").read_bytes()
     rc = main(["train", "--resume", str(run), "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err, err
     lines = err.strip().splitlines()
-    assert lines[0].startswith("stqe: ") and "starting it again from step 0" in lines[0]
-    assert len(lines) == 2 and lines[1].startswith("stqe: error: "), err
-    assert f"'{run}'" in lines[1] and "No space left on device" in lines[1], lines[1]
+    assert len(lines) == 1 and lines[0].startswith("stqe: error: "), err
+    assert f"'{run}'" in lines[0] and "No space left on device" in lines[0], lines[0]
     assert not (run / "model.pt").exists() and not (run / "train.csv").exists()
+    assert (run / "config.json").read_bytes() == config
 
 
 @needs_dev_full

@@ -187,7 +187,7 @@ def test_resume_to_a_larger_step_count_and_of_a_finished_run(tmp_path):
     _assert_same_run(long, short)
     assert read_status(short)["steps"] == 1200  # type: ignore[index]
     text = _finish(_resume(short, "--steps", "600"), rc=2)
-    assert "below the checkpoint's env step" in text
+    assert "steps=600 is below env step 1200, which" in text  # the run's step, not the ckpt's
     text = _finish(_resume(short, "--utd", "3"), rc=2)
     assert "--utd cannot be given with --resume" in text
 

@@ -6,7 +6,6 @@ config checks that decide whether an existing run directory may be continued (do
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import signal
 import socket
@@ -14,58 +13,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from stqe.config import SECTIONS, Config
+from stqe.config import Config
 from stqe.errors import StqeError
+from stqe.rundir import RUNTIME_FIELDS, check_existing, config_conflicts, decide, gather
 from stqe.status import read_status
 
-#: Fields that may differ from an existing run's config.json (like ``stqe train --resume``).
-RUNTIME_FIELDS = ("device", "threads")
-
-
-# ================================================================== one run (in a worker process)
-def _flat(cfg: dict[str, Any]) -> dict[str, Any]:
-    """config.json as ``{field: value}`` (algo included), normalised through :class:`Config`."""
-    norm = Config.from_dict(cfg).to_dict()
-    out: dict[str, Any] = {"algo": norm["algo"]}
-    for sec in SECTIONS:
-        out.update(norm[sec])
-    return out
-
-
-def config_conflicts(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
-    """Why a run directory made with config ``old`` cannot continue as config ``new``: one
-    phrase per differing field; ``steps`` may grow, the runtime fields may change."""
-    a, b = _flat(old), _flat(new)
-    out = []
-    for name in a:
-        if name in RUNTIME_FIELDS or a[name] == b[name]:
-            continue
-        if name == "precision" and b[name] == "auto":  # the run keeps the precision it ran in
-            continue
-        if name == "steps":
-            if b[name] < a[name]:
-                out.append(f"steps={b[name]} (the run has steps={a[name]}; steps may only grow)")
-            continue
-        out.append(f"{name}={b[name]!r} (the run has {name}={a[name]!r})")
-    return out
-
-
-def check_existing(run_dir: Path, cfg: Config, name: str | None = None) -> None:
-    """Refuse to reuse a run directory whose config.json differs from ``cfg`` (but steps)."""
-    path = Path(run_dir) / "config.json"
-    if not path.is_file():
-        return
-    try:
-        old = json.loads(path.read_text())
-        problems = config_conflicts(old, cfg.to_dict())
-    except (OSError, ValueError) as exc:
-        raise StqeError(f"'{path}' is not a readable config ({exc})") from None
-    if problems:
-        raise StqeError(
-            f"run {name or run_dir} already exists with another config: the sweep gives "
-            f"{', '.join(problems[:3])}; a run's config is fixed but for a larger steps: "
-            "restore the setting, or give the sweep another --out"
-        )
+__all__ = ["RUNTIME_FIELDS", "check_existing", "config_conflicts", "run_one"]
 
 
 def _one_line(exc: BaseException) -> str:
@@ -80,9 +33,11 @@ def run_one(
 ) -> dict[str, Any]:
     """Bring one run directory to its config's ``steps``; the unit of work of every backend.
 
-    Sets torch's threads (``threads``, unless the config sets its own), then: finished → skip;
-    ``checkpoint.pt`` → resume (steps may have grown: config.json follows); config.json but no
-    checkpoint (killed before its first one) → start again; nothing → start. Never raises:
+    Carries out :func:`stqe.rundir.decide`: skip (finished), resume from ``checkpoint.pt``
+    (steps may have grown: config.json follows), restart (config.json but no checkpoint, not
+    finished), start, or fail with the reason (busy, refused: e.g. a finished run without its
+    checkpoint asked for more steps). Sets torch's threads (``threads``, unless the config sets
+    its own) before training. Never raises:
     returns ``{run_dir, status, env_step, reason, wall_s, action, worker}`` with status
     finished, interrupted (SIGINT/SIGTERM: a checkpoint was written) or failed (the one-line
     reason); ``worker`` says which process ran it (host and pid; a backend may add to it).
@@ -100,49 +55,43 @@ def run_one(
     path = Path(run_dir)
     trainer: Any = None
     try:
-        import torch
-
-        from stqe.checkpoint import CHECKPOINT_FILE, save_json
-        from stqe.runtime import configure_cpu
-        from stqe.trainer import RunInterrupted, Trainer, clear_run_dir
-
         cfg = Config.from_dict(config_dict)
-        n = cfg.run.threads if cfg.run.threads > 0 else threads
-        configure_cpu(n)  # denormal flush before the thread pool exists (runtime.py)
         steps = cfg.run.steps
-        st = read_status(path)
-        if st is not None and st.get("status") == "running":
+        # the one run-directory decision, from what is on disk (reads only: stqe/rundir.py)
+        decision = decide(gather(path, steps, cfg.to_dict(), name=str(path)))
+        if decision.action == "skip":
+            res.update(status="finished", env_step=decision.facts.env_step, action="skipped")
+            return res
+        if decision.action == "busy":
+            st = read_status(path) or {}
             raise StqeError(
                 f"{path} is running in another process (pid {st.get('pid')} on "
                 f"{st.get('host')}); let it finish or stop it, then run the sweep again"
             )
-        if st is not None and st.get("status") == "finished" and st.get("env_step", 0) >= steps:
-            res.update(status="finished", env_step=int(st["env_step"]), action="skipped")
-            return res
-        check_existing(path, cfg)
-        if (path / CHECKPOINT_FILE).is_file():
-            trainer = Trainer.resume(path, device=cfg.run.device, tensorboard=tensorboard)
-            problems = config_conflicts(trainer.cfg.to_dict(), cfg.to_dict())
-            if problems:
-                raise StqeError(f"checkpoint of {path} has another config: {problems[0]}")
-            if steps < trainer.env_step:
-                raise StqeError(
-                    f"steps={steps} is below {path}'s checkpoint at env step {trainer.env_step}"
-                )
-            trainer.cfg.run.steps, trainer.cfg.run.threads = steps, cfg.run.threads
+        if decision.action == "refuse":
+            raise StqeError(decision.reason)
+
+        import torch
+
+        from stqe.runtime import configure_cpu
+        from stqe.trainer import RunInterrupted, Trainer
+
+        n = cfg.run.threads if cfg.run.threads > 0 else threads
+        configure_cpu(n)  # denormal flush before the thread pool exists (runtime.py)
+        if decision.action == "resume":
+            trainer = Trainer.resume(
+                path, device=cfg.run.device, tensorboard=tensorboard, threads=cfg.run.threads
+            )
             if n > 0:
                 torch.set_num_threads(n)
-            cfg_file = path / "config.json"
-            if not cfg_file.is_file() or json.loads(cfg_file.read_text()) != trainer.cfg.to_dict():
-                save_json(trainer.cfg.to_dict(), cfg_file)  # e.g. steps grew
+            trainer.continue_to(steps)  # config.json follows (e.g. steps grew)
             res["action"] = "resumed"
-        else:
-            if (path / "config.json").is_file():
-                clear_run_dir(path)
-                res["action"] = "restarted"
-            else:
-                res["action"] = "started"
-            trainer = Trainer(cfg, run_dir=path, tensorboard=tensorboard, check_length=True)
+        else:  # restart (outputs deleted only after every check passed) or start
+            restart = decision.action == "restart"
+            res["action"] = "restarted" if restart else "started"
+            trainer = Trainer(
+                cfg, run_dir=path, tensorboard=tensorboard, check_length=True, replace=restart
+            )
         res["env_step"] = trainer.env_step
         try:
             trainer.run_until(steps)

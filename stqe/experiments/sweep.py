@@ -32,8 +32,8 @@ from typing import Any, Protocol
 from stqe.config import SECTIONS, field_sections
 from stqe.errors import StqeError
 from stqe.experiments.progress import RATE_MIN_S, RATE_WINDOW_S, Progress, _duration
-from stqe.experiments.runner import check_existing, config_conflicts
 from stqe.experiments.spec import RunSpec, SweepSpec, from_flags, load_toml
+from stqe.rundir import check_existing, config_conflicts, decide, gather
 from stqe.status import RunLock, read_status
 
 SWEEP_FILE = "sweep.json"
@@ -82,6 +82,7 @@ class RunState:
     reported: bool = False  # a result of this invocation arrived
     seen_step: int | None = None  # env_step when first seen running (for steps/s)
     lost_checkpoint: bool = False  # interrupted, but its checkpoint.pt is gone
+    refused: bool = False  # decide() refused it (e.g. finished, no checkpoint, steps grew)
     worker: str = ""  # the process that ran it in this invocation (host, pid; Ray task, node)
 
     def row(self) -> dict[str, Any]:
@@ -135,8 +136,8 @@ class Sweep:
 
     # ------------------------------------------------------------------------------ planning
     def plan(self) -> list[RunState]:
-        """Each run's state from its directory; raises (touching nothing) if an existing run
-        directory holds another config."""
+        """Each run's state from its directory (:func:`stqe.rundir.decide`, reading only);
+        raises (touching nothing) if an existing run directory holds another config."""
         states = []
         for run in self.spec.runs:
             path = self.out / run.run_dir
@@ -144,31 +145,33 @@ class Sweep:
             check_existing(path, cfg, run.run_dir)
             reused = None if path.exists() else self._reused(run, cfg.to_dict())
             s = RunState(run, reused or path, cfg.to_dict())
-            st = read_status(s.path)
-            if reused is not None and st is not None:
+            if reused is not None:
+                st = read_status(reused) or {}
                 s.status, s.env_step, s.action = "finished", int(st["env_step"]), "skipped"
                 s.reason = f"finished in {reused.parent.parent.parent} (reused)"
-            elif st is not None:
-                s.status = str(st.get("status"))
-                s.env_step = int(st.get("env_step") or 0)
+                states.append(s)
+                continue
+            d = decide(gather(path, cfg.run.steps, cfg.to_dict(), name=run.run_dir))
+            f = d.facts
+            s.env_step = f.env_step
+            s.status = f.status or "pending"
+            if f.status is not None:
+                st = read_status(path) or {}
                 s.reason = str(st.get("reason") or "")
-                if s.status == "finished" and s.env_step >= cfg.run.steps:
-                    s.action = "skipped"
-                elif s.status == "finished":
-                    s.status = "pending"  # steps grew: it continues
-                elif s.status == "failed":  # retried
-                    s.status, s.reason = "pending", f"failed before: {s.reason}"
-                elif s.status == "running":
-                    s.reason = (
-                        f"running in another process (pid {st.get('pid')} on {st.get('host')})"
-                    )
-                elif s.status == "interrupted" and s.env_step > 0 and _lost_checkpoint(path):
-                    s.lost_checkpoint = True
-                    s.reason = (
-                        f"interrupted at env step {s.env_step}, but its checkpoint.pt is missing "
-                        "(checkpoints are not in git: a fresh clone has none), so it starts "
-                        "again from step 0"
-                    )
+            if d.action == "skip":
+                s.action = "skipped"
+            elif d.action == "busy":
+                st = read_status(path) or {}
+                s.status = "running"
+                s.reason = f"running in another process (pid {st.get('pid')} on {st.get('host')})"
+            elif d.action == "refuse":  # failed here, with the reason; its directory untouched
+                s.status, s.reason, s.refused = "failed", d.reason, True
+            elif s.status == "finished":
+                s.status = "pending"  # steps grew: it continues from its checkpoint
+            elif s.status == "failed":  # retried
+                s.status, s.reason = "pending", f"failed before: {s.reason}"
+            if d.action == "restart" and f.env_step > 0:
+                s.lost_checkpoint, s.reason = True, d.reason
             states.append(s)
         self.states = states
         return states
@@ -208,7 +211,11 @@ class Sweep:
         """Indices of the planned runs this invocation would hand out, in :func:`run_order`
         (not the finished ones, nor those running in another process)."""
         states = self.states
-        todo = {i for i, s in enumerate(states) if s.action != "skipped" and s.status != "running"}
+        todo = {
+            i
+            for i, s in enumerate(states)
+            if s.action != "skipped" and s.status != "running" and not s.refused
+        }
         # Ranked over the whole grid, then filtered: the seeds keep the grid's order even when
         # the first run to do is of a later seed.
         order = run_order(
@@ -231,6 +238,10 @@ class Sweep:
             self.jobs = self.spec.jobs or cores
         else:
             self.jobs = self.spec.jobs or 0
+        if todo and self.spec.backend == "ray":  # before OUT, its lock or sweep.json exist
+            from stqe.experiments.ray_backend import import_ray
+
+            import_ray()
         lock = self._lock()
         self.started = _now()
         stopped: int | None = None
@@ -366,7 +377,7 @@ class Sweep:
     def _reconcile(self) -> None:
         """Runs with no result of this invocation (stopped before a result came back)."""
         for s in self.states:
-            if s.action == "skipped" or s.reported:
+            if s.action == "skipped" or s.reported or s.refused:
                 continue
             busy = s.status == "running" and s.reason.startswith("running in another")
             if not busy:
@@ -620,13 +631,6 @@ def command_line(args: argparse.Namespace) -> str:
     return shlex.join(parts)
 
 
-def _lost_checkpoint(run_dir: Path) -> bool:
-    """An interrupted run directory without its checkpoint (imports torch only when asked)."""
-    from stqe.checkpoint import CHECKPOINT_FILE
-
-    return not (run_dir / CHECKPOINT_FILE).is_file()
-
-
 def run_cli(args: argparse.Namespace) -> int:
     """``stqe sweep``: 0 when all runs finished, 1 when any failed, 130 on Ctrl-C."""
     spec = spec_from_args(args)
@@ -644,7 +648,9 @@ def run_cli(args: argparse.Namespace) -> int:
                 n = spec.phase_of(s.spec)
                 note += f" [phase {n + 1}]" if n < len(spec.phases) else " [after the phases]"
             what = (
-                f"{k + 1:>3d}." if k < len(todo) else ("skip" if s.action == "skipped" else "busy")
+                f"{k + 1:>3d}."
+                if k < len(todo)
+                else ("skip" if s.action == "skipped" else "fail" if s.refused else "busy")
             )
             print(f"{what:4s} {s.status:11s} {s.env_step:>8d}  {s.path}{note}")
         return 0
