@@ -129,7 +129,7 @@ def load_file(path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:
     try:
         data = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:
-        if isinstance(exc, OSError):
+        if isinstance(exc, OSError) and exc.errno not in (None, errno.EINVAL):
             raise disk_error(exc, p, "read") from None
         text = str(exc)
         if "Weights only load failed" in text or "Unsupported" in text:
@@ -138,7 +138,7 @@ def load_file(path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:
                 f"refusing to load '{p}': it holds pickled objects{bad} that could run code "
                 "when loaded; stqe files contain only tensors and plain values"
             ) from None
-        raise StqeError(f"'{p}' is not a readable stqe file ({type(exc).__name__})") from None
+        raise damaged(p, exc) from None
     fmt = data.get("format") if isinstance(data, dict) else None
     if fmt in _LEGACY:
         raise StqeError(f"'{p}' was written by stqe 0.1 in an older format; retrain or re-save it")
@@ -198,6 +198,20 @@ def check_keys(p: Path, data: dict[str, Any]) -> None:
 
 def _name(typ: type | tuple[type, ...]) -> str:
     return {dict: "dict", int: "integer"}.get(typ, str(typ))  # type: ignore[call-overload]
+
+
+def damaged(p: Path, exc: BaseException) -> StqeError:
+    """A file torch cannot read (truncated by a kill or a full disk, or not a torch file): one
+    line with what torch said and how to recover."""
+    first = " ".join(str(exc).split()).split(". ")[0][:120]
+    why = f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+    hint = "restore it from a copy"
+    if p.name == CHECKPOINT_FILE:
+        hint += (
+            f", or train the run again from step 0 with `stqe train --resume {p.parent} "
+            "--restart` (deletes its logs)"
+        )
+    return StqeError(f"'{p}' is truncated or damaged, not a readable stqe file ({why}); {hint}")
 
 
 def _first_unsafe(text: str) -> str:

@@ -388,10 +388,10 @@ def _run(runner: Any, end: int, no_progress: bool) -> int:
         t.finish()
         t.close()
         last = t.logger.latest.get("eval", {})
+        files = "logs, model.pt and plots" if t.cfg.run.plots else "logs and model.pt"
         print(
             f"stqe: done; final evaluation return {last.get('return_mean', float('nan')):.1f} "
-            f"± {last.get('return_std', float('nan')):.1f}; logs, model.pt and plots in "
-            f"{t.run_dir}"
+            f"± {last.get('return_std', float('nan')):.1f}; {files} in {t.run_dir}"
         )
     return 0
 

@@ -360,6 +360,8 @@ def resolve(cfg: Config, act_dim: int, discrete: bool = False) -> Resolved:
         _positive(getattr(r, name), name)
     if r.warmup < 0 or r.probe_episodes < 0:
         raise StqeError("warmup and probe_episodes must be >= 0")
+    if r.threads < 0:
+        raise StqeError(f"threads must be >= 0 (0 keeps torch's default), got {r.threads}")
     if not 0.0 <= o.gamma <= 1.0:
         raise StqeError(f"gamma must lie in [0, 1], got {o.gamma}")
     if not 0.0 < o.tau <= 1.0:

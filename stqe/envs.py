@@ -237,9 +237,14 @@ def is_registered(env_id: str) -> bool:
 
 
 def env_name(env: EnvSpec) -> str:
-    """A short name for run directories and logs."""
+    """A short name for run directories and logs (and the check that ``env`` is an env)."""
     if isinstance(env, str):
         return env
+    if not isinstance(env, gym.Env) and not callable(env):
+        raise StqeError(
+            "env must be a Gymnasium id (e.g. 'Pendulum-v1'), a gymnasium.Env or a factory, "
+            f"got {env!r} ({type(env).__name__})"
+        )
     spec = getattr(env, "spec", None)
     if spec is not None:
         return str(spec.id)

@@ -78,6 +78,15 @@ def _read_raw(path: Path) -> dict[str, Any] | None:
         raise StqeError(
             f"'{path}': status must be one of {', '.join(STATES)}, got {data.get('status')!r}"
         )
+    for key in ("env_step", "checkpoint_step", "steps"):
+        value = data.get(key)
+        if value is not None and (
+            isinstance(value, bool) or not isinstance(value, int) or value < 0
+        ):
+            raise StqeError(
+                f"'{path}': {key} must be a non-negative integer, got {value!r} "
+                f"({type(value).__name__})"
+            )
     return data
 
 

@@ -219,6 +219,7 @@ CLI_CASES: dict[str, tuple[list[str], str]] = {
         ["--algo", "stqe", "--calib-mc-cutoff=-5"],
         r"calib_mc_cutoff must be >= 0 \(0 uses every step\), got -5$",
     ),
+    "T3 negative threads": (["--threads=-3"], r"threads must be >= 0 .*got -3$"),
 }
 
 
@@ -989,3 +990,48 @@ def test_evaluate_refuses_bad_episodes_and_seeds(
     _refused(rc, capsys.readouterr().err, r"seed must be a non-negative integer, got -1$")
     rc = main(["eval", str(saved_sac), "--episodes", "0", "--device", "cpu"])
     _refused(rc, capsys.readouterr().err, r"--episodes must be >= 1, got 0$")
+
+
+# ------------------------------------------------------------------ issue 27, smaller cases
+def test_a37_env_none_is_named_as_such() -> None:
+    with pytest.raises(StqeError, match=r"^env must be a Gymnasium id .*got None \(NoneType\)$"):
+        stqe.SAC(env=None)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("plots", [True, False])
+def test_t10_final_line_names_only_what_was_written(
+    plots: bool, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "runs"
+    flag = "--plots" if plots else "--no-plots"
+    args = [a for a in BASE if a != "--no-plots"]
+    assert main(["train", "--out", str(out), "--name", "r", *args, flag]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    files = "logs, model.pt and plots" if plots else "logs and model.pt"
+    assert last.endswith(f"; {files} in {out / 'r'}"), last
+    assert (out / "r" / "plots").is_dir() == plots
+
+
+def test_s31_non_utf8_toml_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = tmp_path / "s.toml"
+    spec.write_bytes(b'out = "x"\n# caf\xe9\n')
+    rc = main(["sweep", str(spec), "--dry-run"])
+    _refused(rc, capsys.readouterr().err, rf"{re.escape(str(spec))}: not valid TOML \(not UTF-8")
+
+
+@pytest.mark.parametrize("cut", [0.5, 0.02])
+def test_c1_truncated_checkpoint_says_so_with_a_hint(
+    cut: float, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "runs"
+    assert main(["train", "--out", str(out), "--name", "r", *BASE]) == 0
+    run = out / "r"
+    ckpt = run / "checkpoint.pt"
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(data[: int(len(data) * cut)])
+    capsys.readouterr()
+    rc = main(["train", "--resume", str(run), "--steps", "20", "--no-progress"])
+    err = capsys.readouterr().err
+    where, hint = re.escape(str(ckpt)), re.escape(f"--resume {run} --restart")
+    _refused(rc, err, rf"'{where}' is truncated or damaged.*{hint}")
+    assert "EINVAL" not in err

@@ -343,9 +343,14 @@ def _read_toml(path: Path) -> dict[str, Any]:
                 "reading a TOML sweep file needs Python >= 3.11 or `pip install tomli`"
             ) from None
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise StqeError(f"cannot read sweep file '{path}': {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise StqeError(
+            f"{path}: not valid TOML (not UTF-8 text: byte {exc.start} is "
+            f"{exc.object[exc.start]:#x}); save it as UTF-8"
+        ) from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
