@@ -10,11 +10,12 @@ action   when
 refuse   a file is unreadable or of the wrong type; a live lock (no: ``busy``); the config
          asked for differs from config.json (``steps`` may grow; device/threads may change);
          outputs without config.json; ``steps`` below the env step the run reached
-         (status.json); a finished run without checkpoint.pt asked to go further
+         (status.json); a finished run without checkpoint.pt asked to go further; model.pt
+         (a finished segment) without checkpoint.pt or a finished status
 busy     a live process holds the run's lock (status.json says running)
 start    no config.json and no outputs (a new or empty directory)
 restart  asked for by name (``--restart``); or config.json, not finished, no checkpoint.pt
-         (killed before its first checkpoint, or the checkpoint was lost)
+         and no model.pt (killed before its first checkpoint, or the checkpoint was lost)
 skip     finished at env step >= the steps asked for: nothing to do (with or without a
          checkpoint.pt)
 resume   checkpoint.pt present and more steps to go
@@ -60,6 +61,7 @@ class Facts:
     status: str | None = None  # status.json's state (a dead "running" reads "interrupted")
     env_step: int = 0  # status.json's env_step: the step the run reached
     checkpoint: bool = False  # checkpoint.pt is a file
+    model: bool = False  # model.pt is a file (written only when a run finishes)
     outputs: bool = False  # status, checkpoint, model or a non-empty log exists
     locked: bool = False  # a live process holds RUN_DIR/.lock
     conflicts: tuple[str, ...] = ()  # the config asked for vs config.json
@@ -120,6 +122,14 @@ def decide(f: Facts) -> Decision:
         return out("resume")
     if f.checkpoint:
         return out("resume")
+    if f.model:
+        return out(
+            "refuse",
+            f"{run} holds the {MODEL_FILE} of a finished segment but no {CHECKPOINT_FILE} "
+            f"(status: {f.status or 'none'}), so it cannot continue; restore its "
+            f"{CHECKPOINT_FILE}, or retrain it from step 0 with `stqe train --resume RUN "
+            "--restart` (deletes its logs and model.pt)",
+        )
     if f.env_step > 0:
         return out(
             "restart",
@@ -183,6 +193,7 @@ def gather(
         status=status,
         env_step=env_step,
         checkpoint=(path / CHECKPOINT_FILE).is_file(),
+        model=(path / MODEL_FILE).is_file(),
         outputs=holds_outputs(path),
         locked=status == "running" or is_locked(path),
         conflicts=conflicts,

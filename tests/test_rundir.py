@@ -109,6 +109,16 @@ CASES: dict[str, tuple[dict[str, Any], str, str]] = {
         "restart",
         r"interrupted at env step 40, but its checkpoint\.pt is missing",
     ),
+    "model.pt, no status, no checkpoint": (
+        {"steps": 100, "config": CFG, "model": True, "outputs": True},
+        "refuse",
+        r"holds the model\.pt of a finished segment but no checkpoint\.pt \(status: none\)",
+    ),
+    "extended, interrupted, checkpoint lost": (
+        {"steps": 200, "config": CFG, "status": "interrupted", "env_step": 150, "model": True},
+        "refuse",
+        r"finished segment .*--restart",
+    ),
     "--restart of a finished run": (
         {"steps": 100, "config": CFG, "status": "finished", "env_step": 100, "restart": True},
         "restart",
@@ -396,8 +406,9 @@ def test_c11_restart_checks_the_env_before_deleting_logs(
     finished: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = _copy(finished["a"], tmp_path / "run")
-    _interrupted(run)
+    _interrupted(run)  # killed before its first checkpoint: logs, no checkpoint, no model
     (run / "checkpoint.pt").unlink()
+    (run / "model.pt").unlink()
     _edit_json(run / "config.json", lambda c: c["run"].update(env="NoSuchEnv-v0"))
     before = tree(run)
     rc, _, err = _cli(["train", "--resume", str(run), "--no-progress"], capsys)
@@ -676,3 +687,50 @@ def test_r15_r16_wrong_typed_values_name_the_file(
     rc, _, err = _cli(["train", "--resume", str(run), "--no-progress"], capsys)
     _one_error(rc, err, needle)
     assert tree(run) == before
+
+
+# ============================================================================== module rules
+def _top_level_imports(module: str) -> set[str]:
+    import ast
+
+    import stqe
+
+    path = Path(stqe.__file__).parent / (module.removeprefix("stqe.").replace(".", "/") + ".py")
+    names: set[str] = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    return names
+
+
+def test_rundir_imports_no_torch_at_module_level() -> None:
+    """stqe.rundir and what it imports at module level (config, status, errors) stay in the
+    torch-free column: the sweep's plan and reports use them."""
+    todo, seen = ["stqe.rundir"], set()
+    while todo:
+        mod = todo.pop()
+        seen.add(mod)
+        for name in _top_level_imports(mod):
+            assert not name.startswith("torch"), (mod, name)
+            if name.startswith("stqe.") and name not in seen:
+                todo.append(name)
+    assert {"stqe.config", "stqe.status"} <= seen
+
+
+def test_resume_threads_reach_torch_before_the_trainer_is_built(
+    finished: dict[str, Path], tmp_path: Path
+) -> None:
+    from stqe.trainer import Trainer
+
+    run = _copy(finished["a"], tmp_path / "run")
+    before = torch.get_num_threads()
+    try:
+        trainer = Trainer.resume(run, threads=2, tensorboard=False)
+        assert trainer.cfg.run.threads == 2 and torch.get_num_threads() == 2
+        trainer.continue_to(60)
+        assert json.loads((run / "config.json").read_text())["run"]["threads"] == 2
+        trainer.close()
+    finally:
+        torch.set_num_threads(before)
