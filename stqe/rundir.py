@@ -68,6 +68,7 @@ class Facts:
     restart: bool = False  # the user asked for a restart by name
     problem: str = ""  # an unreadable or mistyped file (one line)
     name: str = ""  # how messages name the run
+    path: str = "RUN"  # the run directory, for the commands messages suggest
 
 
 @dataclass(frozen=True)
@@ -117,7 +118,7 @@ def decide(f: Facts) -> Decision:
                 f"{run} finished at env step {f.env_step} and has no {CHECKPOINT_FILE} "
                 f"(checkpoints are not in git), so it cannot continue to {f.steps} steps; "
                 f"restore its {CHECKPOINT_FILE}, or retrain it from step 0 with "
-                "`stqe train --resume RUN --restart` (deletes its logs and model.pt)",
+                f"`stqe train --resume {f.path} --restart` (deletes its logs and model.pt)",
             )
         return out("resume")
     if f.checkpoint:
@@ -127,7 +128,7 @@ def decide(f: Facts) -> Decision:
             "refuse",
             f"{run} holds the {MODEL_FILE} of a finished segment but no {CHECKPOINT_FILE} "
             f"(status: {f.status or 'none'}), so it cannot continue; restore its "
-            f"{CHECKPOINT_FILE}, or retrain it from step 0 with `stqe train --resume RUN "
+            f"{CHECKPOINT_FILE}, or retrain it from step 0 with `stqe train --resume {f.path} "
             "--restart` (deletes its logs and model.pt)",
         )
     if f.env_step > 0:
@@ -200,6 +201,7 @@ def gather(
         restart=restart,
         problem=problem,
         name=name,
+        path=str(path),
     )
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -134,8 +135,6 @@ CASES: dict[str, tuple[dict[str, Any], str, str]] = {
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_decide(case: str) -> None:
-    import re
-
     facts, action, reason = CASES[case]
     d = decide(Facts(**facts))
     assert d.action == action, d
@@ -191,8 +190,6 @@ def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str,
 
 
 def _one_error(rc: int, err: str, needle: str) -> str:
-    import re
-
     assert rc == 2, err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("stqe: error: "), err
@@ -319,7 +316,8 @@ def test_c20_extending_a_finished_run_without_checkpoint_is_refused(
     (run / "checkpoint.pt").unlink()
     before = tree(run)
     rc, _, err = _cli(["train", "--resume", str(run), "--steps", "80", "--no-progress"], capsys)
-    _one_error(rc, err, r"finished at env step 40 and has no checkpoint\.pt.*--restart")
+    hint = re.escape(f"`stqe train --resume {run} --restart`")
+    _one_error(rc, err, rf"finished at env step 40 and has no checkpoint\.pt.*{hint}")
     assert tree(run) == before
 
 
