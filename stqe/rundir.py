@@ -7,7 +7,7 @@ turns the facts into one :class:`Decision` (pure, no I/O):
 ======== ================================================================================
 action   when
 ======== ================================================================================
-refuse   a file is unreadable or of the wrong type; a live lock (no: ``busy``); the config
+refuse   a run file is unreadable, mistyped or not a regular file; the config
          asked for differs from config.json (``steps`` may grow; device/threads may change);
          outputs without config.json; ``steps`` below the env step the run reached
          (status.json); a finished run without checkpoint.pt asked to go further; model.pt
