@@ -219,6 +219,7 @@ CLI_CASES: dict[str, tuple[list[str], str]] = {
         ["--algo", "stqe", "--calib-mc-cutoff=-5"],
         r"calib_mc_cutoff must be >= 0 \(0 uses every step\), got -5$",
     ),
+    "T3 negative threads": (["--threads=-3"], r"threads must be >= 0 .*got -3$"),
 }
 
 
@@ -753,18 +754,19 @@ def test_full_disk_on_resume_through_the_cli(
 ) -> None:
     # No patching: `--resume` of a run with no checkpoint restarts it in place, and the
     # writability probe RUN/.write-test (a plain write, not an atomic rename) hits the kernel's
-    # ENOSPC.
+    # ENOSPC. The restart checks everything before it says so or deletes anything: one line.
     run = tmp_path / "run"
     _hand_made_run(run)
     (run / ".write-test").symlink_to("/dev/full")
+    config = (run / "config.json").read_bytes()
     rc = main(["train", "--resume", str(run), "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err, err
     lines = err.strip().splitlines()
-    assert lines[0].startswith("stqe: ") and "starting it again from step 0" in lines[0]
-    assert len(lines) == 2 and lines[1].startswith("stqe: error: "), err
-    assert f"'{run}'" in lines[1] and "No space left on device" in lines[1], lines[1]
+    assert len(lines) == 1 and lines[0].startswith("stqe: error: "), err
+    assert f"'{run}'" in lines[0] and "No space left on device" in lines[0], lines[0]
     assert not (run / "model.pt").exists() and not (run / "train.csv").exists()
+    assert (run / "config.json").read_bytes() == config
 
 
 @needs_dev_full
@@ -988,3 +990,48 @@ def test_evaluate_refuses_bad_episodes_and_seeds(
     _refused(rc, capsys.readouterr().err, r"seed must be a non-negative integer, got -1$")
     rc = main(["eval", str(saved_sac), "--episodes", "0", "--device", "cpu"])
     _refused(rc, capsys.readouterr().err, r"--episodes must be >= 1, got 0$")
+
+
+# ------------------------------------------------------------------ issue 27, smaller cases
+def test_a37_env_none_is_named_as_such() -> None:
+    with pytest.raises(StqeError, match=r"^env must be a Gymnasium id .*got None \(NoneType\)$"):
+        stqe.SAC(env=None)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("plots", [True, False])
+def test_t10_final_line_names_only_what_was_written(
+    plots: bool, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "runs"
+    flag = "--plots" if plots else "--no-plots"
+    args = [a for a in BASE if a != "--no-plots"]
+    assert main(["train", "--out", str(out), "--name", "r", *args, flag]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    files = "logs, model.pt and plots" if plots else "logs and model.pt"
+    assert last.endswith(f"; {files} in {out / 'r'}"), last
+    assert (out / "r" / "plots").is_dir() == plots
+
+
+def test_s31_non_utf8_toml_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = tmp_path / "s.toml"
+    spec.write_bytes(b'out = "x"\n# caf\xe9\n')
+    rc = main(["sweep", str(spec), "--dry-run"])
+    _refused(rc, capsys.readouterr().err, rf"{re.escape(str(spec))}: not valid TOML \(not UTF-8")
+
+
+@pytest.mark.parametrize("cut", [0.5, 0.02])
+def test_c1_truncated_checkpoint_says_so_with_a_hint(
+    cut: float, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "runs"
+    assert main(["train", "--out", str(out), "--name", "r", *BASE]) == 0
+    run = out / "r"
+    ckpt = run / "checkpoint.pt"
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(data[: int(len(data) * cut)])
+    capsys.readouterr()
+    rc = main(["train", "--resume", str(run), "--steps", "20", "--no-progress"])
+    err = capsys.readouterr().err
+    where, hint = re.escape(str(ckpt)), re.escape(f"--resume {run} --restart")
+    _refused(rc, err, rf"'{where}' is truncated or damaged.*{hint}")
+    assert "EINVAL" not in err
