@@ -20,7 +20,6 @@ continues training from it), not a model-only file.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from stqe.errors import StqeError
+from stqe.fsio import save_npz
 
 
 class BaseCallback:
@@ -287,12 +287,5 @@ class _Prepared:
 
 
 def _save_npz(path: Path, **arrays: Any) -> None:
-    """np.savez to a temp file in the same directory, then rename (never half-written)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """np.savez, atomically (stqe/fsio.py)."""
+    save_npz(path, **arrays)

@@ -16,9 +16,7 @@ run code on load) is refused with one line.
 from __future__ import annotations
 
 import errno
-import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -26,58 +24,14 @@ import numpy as np
 import torch
 
 from stqe.errors import StqeError
+from stqe.fsio import atomic_write, disk_error, save_bytes, save_json
+
+__all__ = ["atomic_write", "disk_error", "save_bytes", "save_json"]  # re-exported (fsio.py)
 from stqe.rundir import CHECKPOINT_FILE, MODEL_FILE
 
 MODEL_FORMAT = "stqe-model-v2"
 CHECKPOINT_FORMAT = "stqe-checkpoint-v1"
 _LEGACY = {"stqe-model-v1"}
-
-
-def disk_error(exc: OSError, path: str | os.PathLike[str], action: str = "write") -> StqeError:
-    """A one-line error naming the OS error (e.g. ENOSPC) and the path."""
-    code = errno.errorcode.get(exc.errno or 0, "")
-    what = f"{exc.strerror or exc}" + (f" ({code})" if code else "")
-    return StqeError(f"cannot {action} '{path}': {what}")
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_MODE = 0o666 & ~_umask()  # what open() would give a new file (mkstemp makes it 0600)
-
-
-def _atomic(path: Path, write: Any) -> None:
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    except OSError as exc:
-        raise disk_error(exc, path) from None
-    try:
-        os.chmod(tmp, _MODE)
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise disk_error(exc, path) from None
-        raise
-
-
-def save_json(obj: Any, path: Path) -> None:
-    """Write ``obj`` as indented JSON, atomically."""
-    _atomic(Path(path), lambda fh: fh.write(json.dumps(obj, indent=2).encode()))
-
-
-def save_bytes(data: bytes, path: Path) -> None:
-    """Write ``data`` atomically."""
-    _atomic(Path(path), lambda fh: fh.write(data))
 
 
 def plain(obj: Any) -> Any:
@@ -101,7 +55,7 @@ def plain(obj: Any) -> Any:
 def save_torch(obj: Any, path: Path) -> None:
     """``torch.save`` of ``plain(obj)``, atomically."""
     data = plain(obj)
-    _atomic(Path(path), lambda fh: torch.save(data, fh))
+    atomic_write(path, lambda fh: torch.save(data, fh))
 
 
 def resolve_path(path: str | os.PathLike[str]) -> Path:

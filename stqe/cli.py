@@ -15,38 +15,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from stqe.cliflags import add_field as _add_field
 from stqe.config import SECTIONS
 from stqe.errors import StqeError
 from stqe.presets import PRESETS
-
-
-def _none_or(conv: Any) -> Any:
-    def parse(text: str) -> Any:
-        return None if text.lower() in ("none", "auto") else conv(text)
-
-    parse.__name__ = conv.__name__
-    return parse
-
-
-def _add_field(group: argparse._ArgumentGroup, f: dataclasses.Field[Any], default: Any) -> None:
-    ann = str(f.type)
-    help_ = f.metadata.get("help", "")
-    kw: dict[str, Any] = {
-        "dest": f.name,
-        "default": argparse.SUPPRESS,
-        "help": f"{help_} (default: {default})",
-    }
-    if "choices" in f.metadata:
-        kw["choices"] = f.metadata["choices"]
-    flag = "--" + f.name.replace("_", "-")
-    if ann == "bool":
-        group.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        return
-    if ann.startswith("list"):
-        group.add_argument(flag, type=int, nargs="+", metavar="N", **kw)
-        return
-    base = {"int": int, "float": float, "str": str}[ann.split(" ")[0]]
-    group.add_argument(flag, type=_none_or(base) if "None" in ann else base, **kw)
 
 
 def _peek(argv: list[str], flag: str, default: str) -> str:

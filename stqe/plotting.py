@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from stqe.errors import StqeError
+from stqe.fsio import save_figure
 
 
 def _one_line(exc: BaseException) -> str:
@@ -265,10 +266,10 @@ def plot_runs(runs: Sequence[str | Path], out_dir: str | Path) -> list[Path]:
 
 
 def _save(fig: object, path: Path) -> Path:
+    """Write ``fig`` atomically (stqe/fsio.py) and close it."""
     import matplotlib.pyplot as plt
 
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")  # type: ignore[attr-defined]
-    plt.close(fig)  # type: ignore[arg-type]
-    tmp.replace(path)
-    return path
+    try:
+        return save_figure(fig, path)
+    finally:
+        plt.close(fig)  # type: ignore[arg-type]

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from stqe.errors import StqeError
+from stqe.fsio import save_json
 
 STATUS_FILE, LOCK_FILE = "status.json", ".lock"
 STATES = ("running", "finished", "interrupted", "failed")
@@ -37,8 +38,6 @@ except ImportError:  # pragma: no cover - Windows
 
 def write_status(run_dir: Path, **fields: Any) -> dict[str, Any]:
     """Merge ``fields`` into status.json atomically (temp file + rename); returns the status."""
-    from stqe.checkpoint import save_json
-
     path = Path(run_dir) / STATUS_FILE
     try:
         current = _read_raw(path) or {}

@@ -20,7 +20,6 @@ import json
 import math
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -591,7 +590,9 @@ def test_cli_hook(sweep: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str
 
 # ------------------------------------------------------------------------ no training code
 def test_report_imports_no_training_code() -> None:
-    allowed = {"stqe.errors", "stqe.status", "stqe.checkpoint", "stqe.experiments"}
+    """report and stats import only the torch-free stack (the layers themselves are import-linter
+    contracts in pyproject.toml; tests/test_imports.py imports the real package)."""
+    allowed = {"stqe.errors", "stqe.status", "stqe.fsio", "stqe.experiments"}
     for mod in ("report", "stats"):
         tree = ast.parse((REPO / "stqe" / "experiments" / f"{mod}.py").read_text())
         for node in ast.walk(tree):
@@ -605,13 +606,6 @@ def test_report_imports_no_training_code() -> None:
                 assert not name.startswith("torch"), (mod, name)
                 if name.split(".")[0] == "stqe":
                     assert any(name == a or name.startswith(a + ".") for a in allowed), name
-    # and transitively: with the package's own __init__ (the API, torch) bypassed
-    code = (
-        "import sys, types; pkg = types.ModuleType('stqe'); "
-        f"pkg.__path__ = [{str(REPO / 'stqe')!r}]; sys.modules['stqe'] = pkg; "
-        "import stqe.experiments.report; assert 'torch' not in sys.modules, 'torch imported'"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
 # ----------------------------------------------------------------------- real committed runs

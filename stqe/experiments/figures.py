@@ -6,8 +6,6 @@ the performance profile; each written atomically as a PNG (docs/report.md, "Outp
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -16,6 +14,7 @@ import numpy as np
 
 from stqe.experiments.formatting import _ci, _num, _verdict_text
 from stqe.experiments.runs import ALGO_ORDER, Run, _envs, curve, group_runs
+from stqe.fsio import save_figure
 
 FIGURES = {
     "fig8": "fig8_learning_curves.png",
@@ -61,16 +60,8 @@ def _figure(**kw: Any) -> Any:
 
 
 def save_png(fig: Any, path: Path) -> Path:
-    """Write ``fig`` as PNG atomically (temporary file in the same directory, then rename)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    """Write ``fig`` as PNG atomically (stqe/fsio.py)."""
+    return save_figure(fig, path)
 
 
 def _group_legend_label(algo: str, runs: Sequence[Run]) -> str:

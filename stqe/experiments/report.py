@@ -25,7 +25,6 @@ import math
 import os
 import shlex
 import subprocess
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
@@ -59,6 +58,7 @@ from stqe.experiments.runs import (
     group_runs,
     load_run,
 )
+from stqe.fsio import save_text
 
 # seed report Table 1, p.18 (per stage: SAC, REDQ, AQE, STQE). Their STQE column is shifted by
 # 5000 steps and averages per-episode training returns; re-binned on true 10k stages it reads
@@ -352,18 +352,6 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
-def _write_text(path: Path, text: str) -> None:
-    """Atomic text write (temporary file in the same directory, then rename)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 # =================================================================================== protocol
 def _version(dist: str) -> str:
     try:
@@ -573,9 +561,9 @@ def write_report(
         figures["profile"] = FIGURES["profile"]
     data["figures"] = figures
     data["colours"] = {a: cmap[a] for a in sorted({a for a, _ in groups}, key=_algo_key)}
-    _write_text(out_dir / "report.json", json.dumps(_clean(data), indent=2) + "\n")
+    save_text(json.dumps(_clean(data), indent=2) + "\n", out_dir / "report.json")
     md = out_dir / "report.md"
-    _write_text(md, _markdown(data, figures) + "\n")
+    save_text(_markdown(data, figures) + "\n", md)
     return md
 
 

@@ -33,6 +33,7 @@ from stqe.config import SECTIONS, field_sections
 from stqe.errors import StqeError
 from stqe.experiments.progress import RATE_MIN_S, RATE_WINDOW_S, Progress, _duration
 from stqe.experiments.spec import RunSpec, SweepSpec, from_flags, load_toml
+from stqe.fsio import save_json
 from stqe.rundir import check_existing, config_conflicts, decide, gather
 from stqe.status import RunLock, read_status
 
@@ -458,8 +459,6 @@ class Sweep:
         }
 
     def _write(self) -> None:
-        from stqe.checkpoint import save_json
-
         save_json(self.summary(), self.out / SWEEP_FILE)
 
     def _outcome(self, stopped: int | None) -> str:
@@ -543,7 +542,7 @@ def _now() -> str:
 # ===================================================================================== the CLI
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``stqe sweep`` to the CLI's subparsers."""
-    from stqe.cli import _add_field
+    from stqe.cliflags import add_field as _add_field
 
     p = sub.add_parser(
         "sweep",
