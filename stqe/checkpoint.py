@@ -16,9 +16,7 @@ run code on load) is refused with one line.
 from __future__ import annotations
 
 import errno
-import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -26,58 +24,14 @@ import numpy as np
 import torch
 
 from stqe.errors import StqeError
+from stqe.fsio import atomic_write, disk_error, save_bytes, save_json
+
+__all__ = ["atomic_write", "disk_error", "save_bytes", "save_json"]  # re-exported (fsio.py)
+from stqe.rundir import CHECKPOINT_FILE, MODEL_FILE
 
 MODEL_FORMAT = "stqe-model-v2"
 CHECKPOINT_FORMAT = "stqe-checkpoint-v1"
-MODEL_FILE, CHECKPOINT_FILE = "model.pt", "checkpoint.pt"
 _LEGACY = {"stqe-model-v1"}
-
-
-def disk_error(exc: OSError, path: str | os.PathLike[str], action: str = "write") -> StqeError:
-    """A one-line error naming the OS error (e.g. ENOSPC) and the path."""
-    code = errno.errorcode.get(exc.errno or 0, "")
-    what = f"{exc.strerror or exc}" + (f" ({code})" if code else "")
-    return StqeError(f"cannot {action} '{path}': {what}")
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_MODE = 0o666 & ~_umask()  # what open() would give a new file (mkstemp makes it 0600)
-
-
-def _atomic(path: Path, write: Any) -> None:
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    except OSError as exc:
-        raise disk_error(exc, path) from None
-    try:
-        os.chmod(tmp, _MODE)
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise disk_error(exc, path) from None
-        raise
-
-
-def save_json(obj: Any, path: Path) -> None:
-    """Write ``obj`` as indented JSON, atomically."""
-    _atomic(Path(path), lambda fh: fh.write(json.dumps(obj, indent=2).encode()))
-
-
-def save_bytes(data: bytes, path: Path) -> None:
-    """Write ``data`` atomically."""
-    _atomic(Path(path), lambda fh: fh.write(data))
 
 
 def plain(obj: Any) -> Any:
@@ -101,7 +55,7 @@ def plain(obj: Any) -> Any:
 def save_torch(obj: Any, path: Path) -> None:
     """``torch.save`` of ``plain(obj)``, atomically."""
     data = plain(obj)
-    _atomic(Path(path), lambda fh: torch.save(data, fh))
+    atomic_write(path, lambda fh: torch.save(data, fh))
 
 
 def resolve_path(path: str | os.PathLike[str]) -> Path:
@@ -129,7 +83,7 @@ def load_file(path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:
     try:
         data = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:
-        if isinstance(exc, OSError):
+        if isinstance(exc, OSError) and exc.errno not in (None, errno.EINVAL):
             raise disk_error(exc, p, "read") from None
         text = str(exc)
         if "Weights only load failed" in text or "Unsupported" in text:
@@ -138,13 +92,80 @@ def load_file(path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:
                 f"refusing to load '{p}': it holds pickled objects{bad} that could run code "
                 "when loaded; stqe files contain only tensors and plain values"
             ) from None
-        raise StqeError(f"'{p}' is not a readable stqe file ({type(exc).__name__})") from None
+        raise damaged(p, exc) from None
     fmt = data.get("format") if isinstance(data, dict) else None
     if fmt in _LEGACY:
         raise StqeError(f"'{p}' was written by stqe 0.1 in an older format; retrain or re-save it")
     if fmt not in (MODEL_FORMAT, CHECKPOINT_FORMAT):
         raise StqeError(f"'{p}' is not an stqe model or checkpoint file")
+    check_keys(p, data)
     return p, data
+
+
+#: The keys of each file format and their types (docs/checkpoints.md).
+_KEYS: dict[str, dict[str, type | tuple[type, ...]]] = {
+    MODEL_FORMAT: {"config": dict, "obs_dim": int, "act_dim": int, "agent": dict},
+    CHECKPOINT_FORMAT: {
+        "config": dict,
+        "obs_dim": int,
+        "act_dim": int,
+        "agent": dict,
+        "counters": dict,
+        "rng": dict,
+        "replay": dict,
+        "log_rows": dict,
+    },
+}
+_COUNTERS = ("env_step", "episodes", "evals")
+
+
+def check_keys(p: Path, data: dict[str, Any]) -> None:
+    """Files are data: a file with a valid format tag but a missing or mistyped key is refused
+    with one line naming the file and the key (before any of it is used)."""
+    from stqe.config import Config
+
+    def bad(key: str, want: str, value: Any = None, missing: bool = False) -> StqeError:
+        got = "it is missing" if missing else f"got {type(value).__name__}"
+        return StqeError(f"'{p}' is damaged: key '{key}' must be {want}, {got}")
+
+    for key, typ in _KEYS[data["format"]].items():
+        if key not in data:
+            raise bad(key, f"a {_name(typ)}", missing=True)
+        value = data[key]
+        if isinstance(value, bool) or not isinstance(value, typ):
+            raise bad(key, f"a {_name(typ)}", value)
+    if data["format"] == CHECKPOINT_FORMAT:
+        for key in _COUNTERS:
+            value = data["counters"].get(key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise bad(
+                    f"counters.{key}", "a non-negative integer", value, key not in data["counters"]
+                )
+    source = data.get("env_source", "id")
+    if source not in ("id", "instance", "factory"):
+        raise bad("env_source", "'id', 'instance' or 'factory'", source)
+    try:
+        Config.from_dict(data["config"])
+    except StqeError as exc:
+        raise StqeError(f"'{p}' is damaged: key 'config': {exc}") from None
+
+
+def _name(typ: type | tuple[type, ...]) -> str:
+    return {dict: "dict", int: "integer"}.get(typ, str(typ))  # type: ignore[call-overload]
+
+
+def damaged(p: Path, exc: BaseException) -> StqeError:
+    """A file torch cannot read (truncated by a kill or a full disk, or not a torch file): one
+    line with what torch said and how to recover."""
+    first = " ".join(str(exc).split()).split(". ")[0][:120]
+    why = f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+    hint = "restore it from a copy"
+    if p.name == CHECKPOINT_FILE:
+        hint += (
+            f", or train the run again from step 0 with `stqe train --resume {p.parent} "
+            "--restart` (deletes its logs)"
+        )
+    return StqeError(f"'{p}' is truncated or damaged, not a readable stqe file ({why}); {hint}")
 
 
 def _first_unsafe(text: str) -> str:

@@ -25,7 +25,6 @@ import math
 import os
 import shlex
 import subprocess
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
@@ -35,16 +34,19 @@ import numpy as np
 
 from stqe.errors import StqeError
 from stqe.experiments import stats
+from stqe.experiments.dropsweep import drop_sweep
 from stqe.experiments.figures import (
     FIGURES,
     colour_map,
     fig_bias_probe,
     fig_calibration,
+    fig_drop_by_env,
     fig_learning_curves,
     fig_profile,
     fig_stage_table,
-    zoom_bottom,
+    zoom_from_data,
 )
+from stqe.experiments.figures import zoom_bottom as zoom_bottom
 from stqe.experiments.markdown import _markdown
 from stqe.experiments.pairs import paired_table, parse_pairs
 from stqe.experiments.runs import (
@@ -56,6 +58,7 @@ from stqe.experiments.runs import (
     group_runs,
     load_run,
 )
+from stqe.fsio import save_text
 
 # seed report Table 1, p.18 (per stage: SAC, REDQ, AQE, STQE). Their STQE column is shifted by
 # 5000 steps and averages per-episode training returns; re-binned on true 10k stages it reads
@@ -349,18 +352,6 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
-def _write_text(path: Path, text: str) -> None:
-    """Atomic text write (temporary file in the same directory, then rename)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 # =================================================================================== protocol
 def _version(dist: str) -> str:
     try:
@@ -524,7 +515,9 @@ def build_report(
             "groups": threshold_table(groups, threshold),
         },
         "published_table1": _published(table, stage),
+        "drop_sweep": drop_sweep(groups),
     }
+    data["fig9_zoom"] = zoom_from_data(groups, data["steps_to_threshold"]["threshold"])
     if len(_envs(groups)) > 1:
         data["performance_profile"] = profile_data(groups)
     return runs, data
@@ -551,13 +544,16 @@ def write_report(
     figures: dict[str, str] = {}
     fig_learning_curves(groups, cmap, out_dir / FIGURES["fig8"], width=stage)
     figures["fig8"] = FIGURES["fig8"]
-    zoom = {e: zoom_bottom(t["value"]) for e, t in data["steps_to_threshold"]["threshold"].items()}
+    zoom = data["fig9_zoom"]
     fig_learning_curves(groups, cmap, out_dir / FIGURES["fig9"], bottom=zoom, width=stage)
     figures["fig9"] = FIGURES["fig9"]
     fig_stage_table(data["table1"]["envs"], stage, out_dir / FIGURES["fig10"])
     figures["fig10"] = FIGURES["fig10"]
     if fig_calibration(runs, cmap, out_dir / FIGURES["fig11"]) is not None:
         figures["fig11"] = FIGURES["fig11"]
+    tuned = sorted({t for fam in data["drop_sweep"] for t in fam["tuned"]}, key=_algo_key)
+    if tuned and fig_drop_by_env(groups, tuned, out_dir / FIGURES["fig12"]) is not None:
+        figures["fig12"] = FIGURES["fig12"]
     fig_bias_probe(groups, cmap, out_dir / FIGURES["bias"])
     figures["bias"] = FIGURES["bias"]
     if "performance_profile" in data:
@@ -565,9 +561,9 @@ def write_report(
         figures["profile"] = FIGURES["profile"]
     data["figures"] = figures
     data["colours"] = {a: cmap[a] for a in sorted({a for a, _ in groups}, key=_algo_key)}
-    _write_text(out_dir / "report.json", json.dumps(_clean(data), indent=2) + "\n")
+    save_text(json.dumps(_clean(data), indent=2) + "\n", out_dir / "report.json")
     md = out_dir / "report.md"
-    _write_text(md, _markdown(data, figures) + "\n")
+    save_text(_markdown(data, figures) + "\n", md)
     return md
 
 
