@@ -26,15 +26,6 @@ from stqe.rules import DropRule, Rule, build_rule
 from stqe.runtime import resolve_precision
 
 
-def make_agent(cfg: Config, spaces: Any, device: torch.device) -> Agent:
-    """The agent for an env's :class:`stqe.envs.Spaces`: Box or Discrete actions."""
-    if spaces.discrete:
-        from stqe.discrete import DiscreteAgent
-
-        return DiscreteAgent(cfg, spaces.obs_dim, spaces.act_dim, device)
-    return Agent(cfg, spaces.obs_dim, spaces.act_dim, device)
-
-
 def make_adam(params: Sequence[torch.Tensor], lr: float) -> torch.optim.Adam:
     """Adam with the fused kernel where this torch build offers it, else the foreach one."""
     try:

@@ -35,7 +35,8 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from stqe.agent import Agent, make_agent
+from stqe.agent import Agent
+from stqe.build import make_agent
 from stqe.checkpoint import (
     CHECKPOINT_FILE,
     CHECKPOINT_FORMAT,

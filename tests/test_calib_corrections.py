@@ -21,8 +21,9 @@ from test_resume import _assert_same_run
 
 import stqe
 from stqe import STQE, STQEHonest
-from stqe.agent import Agent, make_agent
+from stqe.agent import Agent
 from stqe.api import algorithm_class
+from stqe.build import make_agent
 from stqe.calibration import ReturnTracker, discounted_returns, soft_returns, tail_weights
 from stqe.checkpoint import CHECKPOINT_FILE
 from stqe.discrete import DiscreteAgent

@@ -20,7 +20,7 @@ from test_resume import _assert_same_run
 
 import stqe
 from stqe import StqeError
-from stqe.agent import make_agent
+from stqe.build import make_agent
 from stqe.config import resolve
 from stqe.discrete import DiscreteAgent
 from stqe.envs import Spaces, check_spaces, make_env
