@@ -22,6 +22,19 @@ from typing import Any
 from stqe.config import Config, apply_overrides
 from stqe.errors import StqeError
 
+_STQE: dict[str, Any] = dict(
+    ensemble_size=10,
+    outputs=1,
+    rule="mean_of_lowest",
+    actor_reads="mean",
+    utd=5,
+    calibrate=True,
+    calib_interval=1000,
+    calib_interval_unit="grad_steps",
+    calib_start=0,
+    calib_window=5000,
+)
+
 PRESETS: dict[str, dict[str, Any]] = {
     # §1: SAC, two critics, clipped double-Q (min) in the target and in the actor.
     "sac": dict(ensemble_size=2, rule="min_of_subset", subset_size=2, actor_reads="min", utd=1),
@@ -33,34 +46,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     ),
     # §6.2-6.3: STQE = AQE + ACC calibrator; κ₀ = ⌈N/2⌉ = 5, κ ∈ [0, N−1], λ 0.1, EMA 0.05,
     # every ≥1000 gradient steps at an episode end from the end of warm-up, window 5000 pairs.
-    "stqe": dict(
-        ensemble_size=10,
-        outputs=1,
-        rule="mean_of_lowest",
-        actor_reads="mean",
-        utd=5,
-        calibrate=True,
-        calib_interval=1000,
-        calib_interval_unit="grad_steps",
-        calib_start=0,
-        calib_window=5000,
-    ),
-    # STQE with an honest bias signal (issue 28; §5 pitfalls 1 and 2): the calibrator's MC
+    "stqe": _STQE,
+    # STQE with an honest bias signal (docs/algorithms/stqe.md §5; ACC pitfalls 1, 2): its MC
     # returns add the entropy bonuses the soft critics learn and bootstrap time-limit cuts.
-    "stqe-honest": dict(
-        ensemble_size=10,
-        outputs=1,
-        rule="mean_of_lowest",
-        actor_reads="mean",
-        utd=5,
-        calibrate=True,
-        calib_interval=1000,
-        calib_interval_unit="grad_steps",
-        calib_start=0,
-        calib_window=5000,
-        calib_tail="bootstrap",
-        calib_soft_return=True,
-    ),
+    "stqe-honest": {**_STQE, "calib_tail": "bootstrap", "calib_soft_return": True},
     # §4, official TQC main.py: 5 nets × 25 atoms, 2 dropped per net, 3×512 critics, G=1.
     "tqc": dict(
         ensemble_size=5,
