@@ -19,6 +19,7 @@ from torch import Tensor
 
 from stqe.calibration import CalibrationRecord, DropCalibrator, ReturnTracker, Schedule
 from stqe.config import Config, resolve, total_drop
+from stqe.losses import actor_loss, alpha_loss, soft_td_target, soft_value
 from stqe.nn import EnsembleCritic, TanhGaussianActor
 from stqe.nn.compiling import compile_critic
 from stqe.replay import Batch, ReplayBuffer
@@ -139,8 +140,8 @@ class Agent:
                     self._compile_critic(torch.cat([batch.obs, batch.act], dim=-1), x, members)
                 next_q = self._target_net(x, members)  # (E', B, K) target-network values
             backup = self.rule.target(next_q.float())  # (B, K'), sorted and dropped in fp32
-            mask = 1.0 - batch.terminated  # (B, 1)
-            return batch.rew + self.cfg.optim.gamma * mask * (backup - alpha * next_logp)
+            next_value = soft_value(backup, alpha, next_logp)
+            return soft_td_target(batch.rew, batch.terminated, self.cfg.optim.gamma, next_value)
 
     def _compile_critic(self, x: Tensor, x_next: Tensor, members: Tensor | None) -> None:
         """``compile``: compile both critic passes on this step's shapes (once per agent)."""
@@ -178,20 +179,22 @@ class Agent:
                 value = self.rule.actor_value(self.critic(obs, act).float())  # (B,)
         finally:
             self.critic.online.requires_grad_(True)
-        actor_loss = (self.alpha * logp.squeeze(-1) - value).mean()
-        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
-        return actor_loss, alpha_loss, logp.detach()
+        return (
+            actor_loss(self.alpha, logp, value),
+            alpha_loss(self.log_alpha, logp, self.target_entropy),
+            logp.detach(),
+        )
 
     def actor_step(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """One actor and one temperature step; returns (actor loss, entropy estimate)."""
-        actor_loss, alpha_loss, logp = self.actor_losses(obs)
+        pi_loss, temp_loss, logp = self.actor_losses(obs)
         self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        pi_loss.backward()
         self.actor_opt.step()
         self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
+        temp_loss.backward()
         self.alpha_opt.step()
-        return actor_loss.detach(), -logp.mean()
+        return pi_loss.detach(), -logp.mean()
 
     def update(self, replay: ReplayBuffer) -> dict[str, Tensor]:
         """One env step's updates: G critic steps on G fresh minibatches, then actor and α.
@@ -204,10 +207,10 @@ class Agent:
         closs = qmean = torch.zeros((), device=self.device)
         for g in range(o.utd):
             closs, qmean = self.critic_step(Batch(*(f[g] for f in batches)), alpha)
-        actor_loss, entropy = self.actor_step(batches.obs[-1])
+        pi_loss, entropy = self.actor_step(batches.obs[-1])
         return {
             "critic_loss": closs,
-            "actor_loss": actor_loss,
+            "actor_loss": pi_loss,
             "alpha": alpha,
             "entropy": entropy,
             "mean_q": qmean,

@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from stqe.agent import Agent
+from stqe.losses import alpha_loss, soft_td_target, soft_value
 from stqe.nn.discrete import CategoricalActor, DiscreteEnsembleCritic, at_actions, per_action
 from stqe.replay import Batch
 
@@ -63,9 +64,8 @@ class DiscreteAgent(Agent):
                     self._compile_critic(batch.obs, batch.next_obs, members)
                 next_q = self.critic.split(self._target_net(batch.next_obs, members))
             backup = per_action(self.rule.target, next_q.float())  # (B, n, 1)
-            soft = (probs * (backup.squeeze(-1) - alpha * logp)).sum(dim=-1, keepdim=True)
-            mask = 1.0 - batch.terminated  # (B, 1)
-            return batch.rew + self.cfg.optim.gamma * mask * soft
+            soft = (probs * soft_value(backup.squeeze(-1), alpha, logp)).sum(dim=-1, keepdim=True)
+            return soft_td_target(batch.rew, batch.terminated, self.cfg.optim.gamma, soft)
 
     def _online_q(self, batch: Batch) -> Tensor:
         return at_actions(self.critic.split(self._online_net(batch.obs)), batch.act)
@@ -78,10 +78,9 @@ class DiscreteAgent(Agent):
                 q = self.critic.all_actions(obs).float()  # (E, B, n, K)
             probs, logp = self.actor.probs(obs)  # (B, n) each
         q_read = per_action(self.rule.actor_value, q)  # (B, n)
-        actor_loss = (probs * (self.alpha * logp - q_read)).sum(dim=-1).mean()
+        pi_loss = (probs * (self.alpha * logp - q_read)).sum(dim=-1).mean()
         neg_entropy = (probs * logp).sum(dim=-1, keepdim=True).detach()  # (B, 1)
-        alpha_loss = -(self.log_alpha * (neg_entropy + self.target_entropy)).mean()
-        return actor_loss, alpha_loss, neg_entropy
+        return pi_loss, alpha_loss(self.log_alpha, neg_entropy, self.target_entropy), neg_entropy
 
     def uniform_log_prob(self) -> float:
         """log-probability of a warm-up action drawn uniformly from the n actions: −log n."""

@@ -1,4 +1,5 @@
-"""Critic losses as pure functions (ALGORITHMS.md §1–4)."""
+"""Losses as pure functions (ALGORITHMS.md §1–4): the SAC formulas that the single agent
+(agent.py, discrete.py) and the seed group (multiseed.py) both call, and the critic losses."""
 
 from __future__ import annotations
 
@@ -8,6 +9,31 @@ import torch
 from torch import Tensor
 
 
+# ----------------------------------------------------------------------------- SAC (§1)
+def soft_td_target(rew: Tensor, terminated: Tensor, gamma: float, next_value: Tensor) -> Tensor:
+    """y = r + γ·(1 − terminated)·V(s'), with V(s') the soft next value (``soft_value``, or
+    its expectation over a Discrete policy). Truncated transitions bootstrap: the mask uses
+    ``terminated`` only (§0.2). rew, terminated: (B, 1); next_value: (B, K')."""
+    mask = 1.0 - terminated
+    return rew + gamma * mask * next_value
+
+
+def soft_value(backup: Tensor, alpha: Tensor, logp: Tensor) -> Tensor:
+    """The soft value of the next action: rule(Q̄(s', ã')) − α·log π(ã'|s')."""
+    return backup - alpha * logp
+
+
+def actor_loss(alpha: Tensor, logp: Tensor, value: Tensor) -> Tensor:
+    """E[α·log π(ã|s) − Q̂(s, ã)] with Q̂ the rule's actor value; logp (B, 1), value (B,)."""
+    return (alpha * logp.squeeze(-1) - value).mean()
+
+
+def alpha_loss(log_alpha: Tensor, logp: Tensor, target_entropy: float) -> Tensor:
+    """−E[log α·(log π + H̄)]: the temperature rises while the entropy is below its target."""
+    return -(log_alpha * (logp.detach() + target_entropy)).mean()
+
+
+# ------------------------------------------------------------------------- critic losses
 def ensemble_mse(current: Tensor, target: Tensor) -> Tensor:
     """Σ_members mean_{B,K} (Q − y)² (§1–3: every member/head regresses to the same y).
 

@@ -32,6 +32,7 @@ from torch import Tensor, nn
 
 from stqe.agent import Agent, make_adam
 from stqe.errors import StqeError
+from stqe.losses import actor_loss, alpha_loss, soft_td_target, soft_value
 from stqe.nn.actor import gaussian_head, tanh_gaussian_sample
 from stqe.nn.ensemble import ensemble_mlp
 from stqe.nn.mixed import affine
@@ -216,11 +217,11 @@ class SeedGroup:
         qmean: list[Tensor] = []
         for g in range(o.utd):
             closs, qmean = self._critic_step(Batch(*(f[:, g] for f in batches)), alpha)
-        actor_loss, entropy = self._actor_step(batches.obs[:, -1], alpha)
+        pi_loss, entropy = self._actor_step(batches.obs[:, -1], alpha)
         return [
             {
                 "critic_loss": closs[s],
-                "actor_loss": actor_loss[s],
+                "actor_loss": pi_loss[s],
                 "alpha": alpha[s],
                 "entropy": entropy[s],
                 "mean_q": qmean[s],
@@ -239,8 +240,8 @@ class SeedGroup:
             ys = []
             for s, a in enumerate(self.agents):
                 backup = a.rule.target(next_q[s].float())
-                mask = 1.0 - batch.terminated[s]
-                ys.append(batch.rew[s] + gamma * mask * (backup - alpha[s] * next_logp[s]))
+                next_value = soft_value(backup, alpha[s], next_logp[s])
+                ys.append(soft_td_target(batch.rew[s], batch.terminated[s], gamma, next_value))
         with self._matmuls():
             q = self._critic(self.critic.params, torch.cat([batch.obs, batch.act], -1), [None])
         losses = [a.rule.loss(q[s].float(), ys[s]) for s, a in enumerate(self.agents)]
@@ -268,8 +269,8 @@ class SeedGroup:
         actor_losses, alpha_losses = [], []
         for s, a in enumerate(self.agents):
             value = a.rule.actor_value(q[s])
-            actor_losses.append((alpha[s] * logp[s].squeeze(-1) - value).mean())
-            alpha_losses.append(-(log_alpha[s] * (logp[s].detach() + a.target_entropy)).mean())
+            actor_losses.append(actor_loss(alpha[s], logp[s], value))
+            alpha_losses.append(alpha_loss(log_alpha[s], logp[s], a.target_entropy))
         self.actor.zero_grad()
         torch.stack(actor_losses).sum().backward()
         self.actor.step()
