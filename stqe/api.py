@@ -103,6 +103,13 @@ class Algorithm:
                 f"predict: observation has shape {obs.shape}, expected {shape} or (n, "
                 f"{', '.join(map(str, shape))}) for a batch"
             )
+        if not np.isfinite(flat).all():
+            rows = np.flatnonzero(~np.isfinite(flat).all(axis=1)).tolist()
+            where = "" if single else f" in batch rows {rows[:5]}"
+            raise StqeError(
+                f"predict: the observation holds NaN or inf{where}; the policy's action for it "
+                "would be meaningless (check the env or the observation's preprocessing)"
+            )
         a = self.agent.act(flat, deterministic=deterministic)
         if t.spaces.discrete:  # indices 0..n−1 -> the env's own actions start..start+n−1
             idx = a.astype(np.int64) + t.action_start

@@ -100,6 +100,7 @@ def check_spaces(env: gym.Env) -> Spaces:
             )
         if np.any(act.high <= act.low):
             raise StqeError(f"action space {act} has high <= low in some dimension")
+        check_box_action(act)
         n_act = int(np.prod(act.shape))
     obs = env.observation_space
     if not isinstance(obs, gym.spaces.Box):
@@ -108,7 +109,34 @@ def check_spaces(env: gym.Env) -> Spaces:
             "observation space (flatten dict observations with "
             "gymnasium.wrappers.FlattenObservation)"
         )
+    check_box_observation(obs)
     return Spaces(int(np.prod(obs.shape)), n_act, discrete)
+
+
+def check_box_action(act: gym.spaces.Box) -> None:
+    """A Box action space must be float and 1-D: the policy's actions in [−1, 1] are rescaled
+    affinely onto its bounds, which an integer dtype would truncate (NaN/inf actions)."""
+    if not np.issubdtype(act.dtype, np.floating):
+        raise StqeError(
+            f"action space {act} has dtype {act.dtype}: stqe needs a float Box action space "
+            "(continuous control); use Discrete for integer actions, or declare the Box "
+            "with dtype=np.float32"
+        )
+    if len(act.shape) != 1:
+        raise StqeError(
+            f"action space {act} has shape {act.shape}: stqe needs a 1-d Box action space; "
+            "reshape the env's actions to one dimension"
+        )
+
+
+def check_box_observation(obs: gym.spaces.Box) -> None:
+    """A Box observation space must be 1-D; a multi-dimensional one is not flattened silently
+    (Gymnasium's FlattenObservation wrapper does it, said in the message)."""
+    if len(obs.shape) != 1:
+        raise StqeError(
+            f"observation space {obs} has shape {obs.shape}: stqe needs a 1-d Box observation "
+            "space; wrap the env in gymnasium.wrappers.FlattenObservation(env) to flatten it"
+        )
 
 
 def stored_spaces(data: dict[str, Any]) -> Spaces:

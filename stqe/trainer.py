@@ -410,12 +410,7 @@ class Trainer:
         in_warmup = self.env_step < r.warmup
         action = self.env.action_space.sample() if in_warmup else agent.act(self._obs)
         next_obs, reward, term, trunc, _ = self.env.step(action)
-        reward = float(reward)
-        if not math.isfinite(reward):
-            raise RunFailed(
-                f"environment {self.cfg.run.env} returned a non-finite reward ({reward}) at env "
-                f"step {self.env_step + 1}; fix the environment (stqe does not train on it)"
-            )
+        reward = self._checked_reward(reward, self.env_step + 1)
         next_obs = self._checked_obs(next_obs, "observation", self.env_step + 1)
         transition = self.replay.total
         self.replay.add(self._obs, action, reward, next_obs, bool(term), bool(trunc))
@@ -464,14 +459,48 @@ class Trainer:
                 self.write_checkpoint()
 
     def _checked_obs(self, obs: Any, what: str, step: int | None = None) -> np.ndarray:
+        """The observation as an array of the observation space's shape, finite; else the run
+        stops (RunFailed) with one line naming the env, reset or the env step, and the fault."""
         arr = np.asarray(obs)
+        at = f" at env step {step}" if step is not None else " at reset"
+        if arr.shape != self.obs_shape:
+            article = "an" if what[0] in "aeiou" else "a"
+            raise RunFailed(
+                f"environment {self.cfg.run.env} returned {article} {what} of shape "
+                f"{arr.shape}{at}, expected {self.obs_shape} (its observation_space); "
+                "fix the environment"
+            )
         if arr.dtype.kind in "fc" and not np.isfinite(arr).all():
-            at = f" at env step {step}" if step is not None else " at reset"
             raise RunFailed(
                 f"environment {self.cfg.run.env} returned a non-finite {what}{at} "
                 f"({arr.ravel()[:6].tolist()}); fix the environment (stqe does not train on it)"
             )
         return arr
+
+    def _checked_reward(self, reward: Any, step: int) -> float:
+        """The reward as a float; a reward that is not a finite real scalar (None, an array of
+        shape (1,), NaN) stops the run (RunFailed) with one line naming "reward", env and step."""
+        scalar = isinstance(reward, (bool, int, float, np.bool_, np.integer, np.floating))
+        if scalar or (
+            isinstance(reward, np.ndarray) and reward.shape == () and reward.dtype.kind in "biuf"
+        ):
+            value = float(reward)
+        else:
+            got = (
+                f"an array of shape {reward.shape}"
+                if isinstance(reward, np.ndarray)
+                else f"{reward!r:.40} ({type(reward).__name__})"
+            )
+            raise RunFailed(
+                f"environment {self.cfg.run.env} returned a reward that is not a real scalar at "
+                f"env step {step}: {got}; return a float from step() (stqe does not train on it)"
+            )
+        if not math.isfinite(value):
+            raise RunFailed(
+                f"environment {self.cfg.run.env} returned a non-finite reward ({value}) at env "
+                f"step {step}; fix the environment (stqe does not train on it)"
+            )
+        return value
 
     def _diverged(self, what: str) -> TrainingDiverged:
         ckpt = (

@@ -231,8 +231,10 @@ def unfinished_runs(runs: Sequence[Run]) -> list[dict[str, Any]]:
 
 
 def first_step_at(steps: np.ndarray, values: np.ndarray, threshold: float) -> int | None:
-    """First env step whose value is >= threshold (None if never)."""
-    hit = np.flatnonzero(np.asarray(values, dtype=float) >= threshold)
+    """First env step whose value is finite and >= threshold (None if never): an inf is never
+    a threshold reached."""
+    values = np.asarray(values, dtype=float)
+    hit = np.flatnonzero(np.isfinite(values) & (values >= threshold))
     return int(steps[hit[0]]) if hit.size else None
 
 
@@ -535,6 +537,20 @@ def build_report(
     return runs, data
 
 
+def check_out_outside_runs(out_dir: Path) -> None:
+    """A report never writes into a run directory (config.json beside eval.csv, train.csv or
+    status.json), nor below one: its figures (bias_probe.png, ...) would overwrite the run's
+    own plots/."""
+    resolved = out_dir.resolve()
+    for folder in (resolved, *resolved.parents):
+        logs = ("eval.csv", "train.csv", "status.json")
+        if (folder / "config.json").is_file() and any((folder / f).is_file() for f in logs):
+            raise StqeError(
+                f"--out '{out_dir}' lies inside the run directory '{folder}': a report would "
+                "overwrite the run's own files (plots/); choose an --out outside every run"
+            )
+
+
 def write_report(
     paths: Sequence[str | os.PathLike[str]],
     out: str | os.PathLike[str],
@@ -549,6 +565,7 @@ def write_report(
         raise StqeError(
             f"--out '{out_dir}' is an existing file; pass a directory (created if missing)"
         )
+    check_out_outside_runs(out_dir)
     runs, data = build_report(paths, threshold=threshold, stage=stage, command=command, pairs=pairs)
     out_dir.mkdir(parents=True, exist_ok=True)
     groups = group_runs(runs)

@@ -161,6 +161,25 @@ def read_csv_columns(path: Path, required: Sequence[str] = ()) -> dict[str, np.n
     return out
 
 
+#: eval.csv columns a report reads as returns: an inf or NaN there is refused, never averaged
+RETURN_COLUMNS = ("return_mean", "return_std", "return_min", "return_max")
+
+
+def check_finite_returns(path: Path, ev: dict[str, np.ndarray]) -> None:
+    """Refuse an eval.csv whose return columns hold inf or NaN (an empty cell included), with
+    one line naming the file, its line and env_step; a report never takes them at face value."""
+    for col in RETURN_COLUMNS:
+        values = ev.get(col)
+        if values is None or np.all(np.isfinite(values)):
+            continue
+        i = int(np.flatnonzero(~np.isfinite(values))[0])
+        raise StqeError(
+            f"'{path}' line {i + 2} (env_step {int(ev['env_step'][i])}): {col} is "
+            f"{values[i]}, not a finite return; a report takes no inf or NaN returns: fix or "
+            f"delete that row, or leave '{path.parent}' out of the report"
+        )
+
+
 def load_run(path: str | os.PathLike[str]) -> Run:
     """Read one run directory (config.json, eval.csv, calibration.csv, status.json)."""
     run_dir = Path(path)
@@ -179,6 +198,7 @@ def load_run(path: str | os.PathLike[str]) -> Run:
             f"'{run_dir}' out of the report"
         )
     ev = read_csv_columns(run_dir / "eval.csv", EVAL_REQUIRED)
+    check_finite_returns(run_dir / "eval.csv", ev)
     order = np.argsort(ev["env_step"], kind="stable")
     ev = {k: v[order] for k, v in ev.items()}
     calib = read_csv_columns(run_dir / "calibration.csv")

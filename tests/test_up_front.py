@@ -1,0 +1,321 @@
+"""Issue 27, the cases left after the run-directory part: spaces checked up front (A32,
+A4/A33/A34/A35, A22/A24), predict with non-finite observations (A7), non-finite report data
+(R14), bounds on grids (S21/T12), ``stqe eval --video`` outputs (E1c/E1d), hints that can help
+(C9/T11), a report ``--out`` inside a run (R10), sweep outputs (S17/S28) and the run's segments.
+
+Every refusal is one line (rc 2 from the CLI); a refused command leaves every run directory
+byte-identical (``tree`` hashes it before and after).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from test_bad_inputs import SMALL, ToyEnv, _status
+
+import stqe
+from stqe.envs import check_spaces
+from stqe.errors import StqeError
+from stqe.trainer import RunFailed
+
+
+# ============================================================= spaces up front (A32, A4, A33-35)
+class SpaceEnv(ToyEnv):
+    """ToyEnv with other declared spaces (the data it returns is ToyEnv's)."""
+
+    def __init__(self, action: gym.spaces.Space, observation: gym.spaces.Space) -> None:
+        super().__init__()
+        self.action_space, self.observation_space = action, observation
+
+
+F32 = np.float32
+#: name -> (action space, observation space, regex of the error)
+SPACE_CASES: dict[str, tuple[gym.spaces.Space, gym.spaces.Space, str]] = {
+    "A32 int64 Box action": (
+        gym.spaces.Box(-2, 2, (1,), np.int64),
+        gym.spaces.Box(-1.0, 1.0, (2,), F32),
+        r"^action space Box\(-2, 2, \(1,\), int64\) has dtype int64: stqe needs a float Box "
+        r"action space .*use Discrete for integer actions",
+    ),
+    "A32 uint8 Box action": (
+        gym.spaces.Box(0, 255, (3,), np.uint8),
+        gym.spaces.Box(-1.0, 1.0, (2,), F32),
+        r"has dtype uint8: stqe needs a float Box action space",
+    ),
+    "A34 2-d Box action": (
+        gym.spaces.Box(-1.0, 1.0, (2, 2), F32),
+        gym.spaces.Box(-1.0, 1.0, (2,), F32),
+        r"has shape \(2, 2\): stqe needs a 1-d Box action space",
+    ),
+    "A33 2-d Box observation": (
+        gym.spaces.Box(-1.0, 1.0, (1,), F32),
+        gym.spaces.Box(-1.0, 1.0, (3, 4), F32),
+        r"^observation space Box\(-1\.0, 1\.0, \(3, 4\), float32\) has shape \(3, 4\): stqe needs "
+        r"a 1-d Box observation space; wrap the env in gymnasium\.wrappers\.FlattenObservation",
+    ),
+    "A35 0-d Box observation": (
+        gym.spaces.Box(-1.0, 1.0, (1,), F32),
+        gym.spaces.Box(-1.0, 1.0, (), F32),
+        r"has shape \(\): stqe needs a 1-d Box observation space",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(SPACE_CASES))
+def test_unsupported_spaces_are_refused_at_construction(case: str, tmp_path: Path) -> None:
+    act, obs, needle = SPACE_CASES[case]
+    with pytest.raises(StqeError, match=needle):
+        check_spaces(SpaceEnv(act, obs))
+    run = tmp_path / "run"
+    with pytest.raises(StqeError, match=needle):
+        stqe.SAC(SpaceEnv(act, obs), run_dir=run, tensorboard=False, **SMALL)
+    assert not run.exists()
+
+
+def test_spaces_refused_through_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from test_bad_inputs import BASE, _refused
+
+    from stqe.cli import main
+
+    env_id = "StqeTestIntActionEnv-v0"
+    act, obs, needle = SPACE_CASES["A32 int64 Box action"]
+    gym.register(id=env_id, entry_point=lambda: SpaceEnv(act, obs))
+    try:
+        rc = main(["train", "--out", str(tmp_path / "runs"), *BASE, "--env", env_id])
+    finally:
+        gym.registry.pop(env_id)
+    _refused(rc, capsys.readouterr().err, needle.lstrip("^"))
+    assert not (tmp_path / "runs").exists()
+
+
+class ImageEnv(ToyEnv):
+    """A (2, 3) Box observation: refused as it is, trained once flattened."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (2, 3), F32)
+
+    def reset(self, **kw: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        _, info = super().reset(**kw)
+        return np.zeros((2, 3), F32), info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        obs, reward, term, trunc, info = super().step(action)
+        return np.resize(obs, (2, 3)), reward, term, trunc, info
+
+
+def test_a33_a_flattened_observation_trains(tmp_path: Path) -> None:
+    with pytest.raises(StqeError, match="FlattenObservation"):
+        stqe.SAC(ImageEnv(), tensorboard=False, **SMALL)
+    model = stqe.SAC(
+        gym.wrappers.FlattenObservation(ImageEnv()),
+        run_dir=tmp_path / "r",
+        tensorboard=False,
+        **SMALL,
+    )
+    model.learn(40)  # past the warm-up (32): the networks see 6-d observations
+    assert model.num_timesteps == 40
+    action, _ = model.predict(np.zeros(6, F32))
+    assert action.shape == (1,)
+    model.close()
+
+
+class FaultyEnv(ToyEnv):
+    """ToyEnv whose reset observation, step observation or reward is replaced at one step."""
+
+    def __init__(
+        self,
+        reset_obs: Any = None,
+        obs_at: int = 0,
+        obs: Any = None,
+        reward_at: int = 0,
+        reward: Any = None,
+    ) -> None:
+        super().__init__()
+        self.reset_obs, self.obs_at, self.obs, self.reward_at = reset_obs, obs_at, obs, reward_at
+        self.bad_reward = reward
+
+    def reset(self, **kw: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = super().reset(**kw)
+        return (obs if self.reset_obs is None else self.reset_obs), info
+
+    def step(self, action: np.ndarray) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, term, trunc, info = super().step(action)
+        if self.total == self.obs_at:
+            obs = self.obs
+        if self.total == self.reward_at:
+            reward = self.bad_reward
+        return obs, reward, term, trunc, info
+
+
+ENV = "environment FaultyEnv returned"
+#: name -> (FaultyEnv arguments, regex of the one-line error)
+DATA_CASES: dict[str, tuple[dict[str, Any], str]] = {
+    "A4 reset observation (3,)": (
+        {"reset_obs": np.zeros(3, F32)},
+        rf"^{ENV} a reset observation of shape \(3,\) at reset, expected \(2,\) \(its "
+        r"observation_space\); fix the environment$",
+    ),
+    "A4 reset observation (1, 2)": (
+        {"reset_obs": np.zeros((1, 2), F32)},
+        rf"^{ENV} a reset observation of shape \(1, 2\) at reset, expected \(2,\)",
+    ),
+    "A4 step observation (3,)": (
+        {"obs_at": 40, "obs": np.zeros(3, F32)},
+        rf"^{ENV} an observation of shape \(3,\) at env step 40, expected \(2,\)",
+    ),
+    "A4 step observation scalar": (
+        {"obs_at": 7, "obs": 0.5},
+        rf"^{ENV} an observation of shape \(\) at env step 7, expected \(2,\)",
+    ),
+    "A22 reward of shape (1,)": (
+        {"reward_at": 45, "reward": np.ones(1, F32)},
+        rf"^{ENV} a reward that is not a real scalar at env step 45: an array of shape \(1,\); "
+        r"return a float from step\(\)",
+    ),
+    "A24 reward None": (
+        {"reward_at": 3, "reward": None},
+        rf"^{ENV} a reward that is not a real scalar at env step 3: None \(NoneType\)",
+    ),
+    "reward a string": (
+        {"reward_at": 5, "reward": "1.0"},
+        rf"^{ENV} a reward that is not a real scalar at env step 5: '1\.0' \(str\)",
+    ),
+    "reward inf as a 0-d array": (
+        {"reward_at": 9, "reward": np.array(np.inf)},
+        rf"^{ENV} a non-finite reward \(inf\) at env step 9",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(DATA_CASES))
+def test_env_data_of_the_wrong_kind_stops_the_run(case: str, tmp_path: Path) -> None:
+    kw, needle = DATA_CASES[case]
+    run = tmp_path / "run"
+    model = stqe.SAC(FaultyEnv(**kw), run_dir=run, tensorboard=False, **SMALL)
+    with pytest.raises(RunFailed, match=needle) as info:
+        model.learn(60)
+    assert len(str(info.value).splitlines()) == 1
+    st = _status(run)
+    assert st["status"] == "failed" and re.search(needle.lstrip("^").rstrip("$"), st["reason"])
+    assert not (run / "model.pt").exists()
+    model.close()
+
+
+def test_valid_scalar_rewards_of_every_kind_train(tmp_path: Path) -> None:
+    for reward in (np.float32(0.5), np.float64(0.5), np.array(0.5), 1, np.int64(1), True):
+        model = stqe.SAC(FaultyEnv(reward_at=2, reward=reward), tensorboard=False, **SMALL)
+        model.learn(5)
+        assert model.trainer.replay.total == 5
+        model.close()
+
+
+# =================================================================== A7: predict with NaN / inf
+@pytest.mark.parametrize(
+    "obs, where",
+    [
+        (np.array([np.nan, 0.0], F32), ""),
+        (np.array([0.0, np.inf], F32), ""),
+        (np.array([[0.0, 0.0], [0.0, -np.inf], [np.nan, 1.0]], F32), " in batch rows [1, 2]"),
+    ],
+    ids=["nan", "inf", "batch"],
+)
+def test_a7_predict_refuses_non_finite_observations(obs: np.ndarray, where: str) -> None:
+    model = stqe.SAC(ToyEnv(), tensorboard=False, **SMALL)
+    msg = f"predict: the observation holds NaN or inf{where}; the policy's action"
+    with pytest.raises(StqeError, match=f"^{re.escape(msg)}"):
+        model.predict(obs)
+    assert model.predict(np.zeros((3, 2), F32))[0].shape == (3, 1)  # finite rows still act
+    model.close()
+
+
+# ============================================== R14: non-finite returns, R10: --out inside a run
+def _report_run(root: Path, returns: list[str]) -> Path:
+    """A hand-made finished run: config.json, status.json and eval.csv with ``returns``."""
+    import json
+
+    from test_report import EVAL_COLS
+
+    run = root / "sac_Pendulum-v1_s0"
+    run.mkdir(parents=True)
+    cfg = {"algo": "sac", "run": {"env": "Pendulum-v1", "seed": 0, "steps": 100 * len(returns)}}
+    (run / "config.json").write_text(json.dumps(cfg))
+    status = {"status": "finished", "env_step": 100 * len(returns), "steps": 100 * len(returns)}
+    (run / "status.json").write_text(json.dumps(status))
+    rows = [",".join(EVAL_COLS)]
+    for i, ret in enumerate(returns, start=1):
+        rows.append(",".join([str(100 * i), ret, *["0"] * (len(EVAL_COLS) - 2)]))
+    (run / "eval.csv").write_text("\n".join(rows) + "\n")
+    return run
+
+
+@pytest.mark.parametrize(
+    "returns, line, step, value",
+    [
+        (["-500", "inf", "-300"], 3, 200, "inf"),
+        (["nan", "-400"], 2, 100, "nan"),
+        (["-500", "-400", "-inf"], 4, 300, "-inf"),
+        (["-500", ""], 3, 200, "nan"),  # an empty cell
+    ],
+    ids=["inf", "nan", "-inf", "empty"],
+)
+def test_r14_report_refuses_non_finite_returns(
+    returns: list[str],
+    line: int,
+    step: int,
+    value: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from test_bad_inputs import _refused
+    from test_rundir import tree
+
+    from stqe.cli import main
+
+    run = _report_run(tmp_path / "sweep", returns)
+    before = tree(tmp_path)
+    out = tmp_path / "report"
+    rc = main(["report", str(tmp_path / "sweep"), "--out", str(out), "--threshold", "-450"])
+    csv_path = re.escape(str(run / "eval.csv"))
+    needle = rf"^stqe: error: '{csv_path}' line {line} \(env_step {step}\): return_mean is {value}"
+    _refused(rc, capsys.readouterr().err, needle + r", not a finite return; .*out of the report$")
+    assert tree(tmp_path) == before and not out.exists()
+
+
+def test_r14_an_inf_never_reaches_a_threshold() -> None:
+    from stqe.experiments.report import first_step_at
+
+    steps = np.array([100, 200, 300])
+    assert first_step_at(steps, np.array([np.inf, -300.0, -100.0]), -200.0) == 300
+    assert first_step_at(steps, np.array([np.nan, np.inf, -500.0]), -200.0) is None
+    assert first_step_at(steps, np.array([-500.0, -150.0, np.inf]), -200.0) == 200
+
+
+@pytest.mark.parametrize("where", ["plots", "plots/sub", ".", "deeper/x"])
+def test_r10_report_out_inside_a_run_is_refused(
+    where: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from test_bad_inputs import _refused
+    from test_rundir import tree
+
+    from stqe.cli import main
+
+    run = _report_run(tmp_path / "sweep", ["-500", "-400"])
+    (run / "plots").mkdir()
+    (run / "plots" / "bias_probe.png").write_bytes(b"the run's own plot")
+    before = tree(tmp_path)
+    out = run / where
+    rc = main(["report", str(run), "--out", str(out)])
+    needle = (
+        rf"--out '{re.escape(str(out))}' lies inside the run directory "
+        rf"'{re.escape(str(run.resolve()))}': a report would overwrite the run's own files"
+    )
+    _refused(rc, capsys.readouterr().err, needle)
+    assert tree(tmp_path) == before
+    assert main(["report", str(run), "--out", str(tmp_path / "report")]) == 0  # beside it: fine
+    assert (run / "plots" / "bias_probe.png").read_bytes() == b"the run's own plot"
