@@ -537,22 +537,34 @@ def _available_memory(device_type: str, device: str = "") -> int | None:
 
 
 def check_buffer_memory(
-    cfg: Config, obs_dim: int, act_dim: int, device_type: str, available: int | None = None
+    cfg: Config,
+    obs_dim: int,
+    act_dim: int,
+    device_type: str,
+    available: int | None = None,
+    copies: int = 1,
 ) -> None:
-    """Refuse a replay buffer larger than the free memory of its device.
+    """Refuse a replay buffer (``copies`` of them: the seeds of one ``--seeds`` group) larger
+    than the free memory of its device.
 
     ``available`` (bytes) overrides the measured free memory (tests); when it cannot be measured
     the check is skipped.
     """
     n = cfg.optim.buffer_size
-    need = replay_bytes(n, obs_dim, act_dim)
+    need = copies * replay_bytes(n, obs_dim, act_dim)
     if available is None:
         available = _available_memory(device_type, cfg.run.device)
-    if available is not None and need > available:
-        raise StqeError(
-            f"replay buffer of {n} transitions needs {need / 2**30:.1f} GiB but only "
-            f"{available / 2**30:.1f} GiB of memory is available; lower --buffer-size"
-        )
+    if available is None or need <= available:
+        return
+    what = f"replay buffer of {n} transitions needs"
+    fix = "lower --buffer-size"
+    if copies > 1:
+        what = f"replay buffers of {copies} seeds x {n} transitions need"
+        fix = "lower --buffer-size or train fewer seeds at once"
+    raise StqeError(
+        f"{what} {need / 2**30:.1f} GiB but only {available / 2**30:.1f} GiB of memory is "
+        f"available; {fix}"
+    )
 
 
 def _positive(value: Any, name: str, what: str = "") -> None:

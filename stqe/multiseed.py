@@ -338,16 +338,21 @@ def seed_group(
 ) -> SeedGroupTrainer:
     """A group of fresh trainers, one per seed, in ``run_dir(default_name, seed)``
     (default name ``ALGO_ENV_sSEED``); trainers already built are closed if one fails."""
+    from stqe.config import check_buffer_memory
     from stqe.envs import spaces_of
     from stqe.presets import make_config
-    from stqe.trainer import Trainer
+    from stqe.trainer import Trainer, resolve_device
 
     # refuse what check_group would refuse before any run directory is made
     cfgs = [make_config(algo, env, **overrides, seed=seed) for seed in seeds]
-    if spaces_of(env).discrete:
+    spaces = spaces_of(env)
+    if spaces.discrete:
         raise StqeError(_DISCRETE)
     if cfgs and cfgs[0].optim.compile:
         raise StqeError(_COMPILE)
+    if cfgs:  # the replay buffers of every seed at once, not one seed's
+        device = resolve_device(cfgs[0].run.device).type
+        check_buffer_memory(cfgs[0], spaces.obs_dim, spaces.act_width, device, copies=len(cfgs))
     trainers: list[Trainer] = []
     try:
         for seed, cfg in zip(seeds, cfgs, strict=True):

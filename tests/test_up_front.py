@@ -319,3 +319,101 @@ def test_r10_report_out_inside_a_run_is_refused(
     assert tree(tmp_path) == before
     assert main(["report", str(run), "--out", str(tmp_path / "report")]) == 0  # beside it: fine
     assert (run / "plots" / "bias_probe.png").read_bytes() == b"the run's own plot"
+
+
+# ==================================================== S21 / T12: bounds on grids and seed groups
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (
+            ["train", "--seeds", "0-4294967295"],
+            r"--seeds: seeds '0-4294967295' gives 4294967296 runs, more than the limit of 10000 "
+            r"\(stqe\.experiments\.spec\.MAX_RUNS\); split them over several commands$",
+        ),
+        (["train", "--seeds", "0-9999,20000"], r"--seeds: seeds '0-9999,20000' gives 10001 runs"),
+        (["sweep", "--algos", "sac", "--seeds", "0-100000", "--dry-run"], r"gives 100001 runs"),
+        (
+            ["sweep", "--algos", "sac", "redq", "--seeds", "0-5000", "--dry-run"],
+            r"2 algorithms x 1 envs x 5001 seeds gives 10002 runs, more than the limit of 10000",
+        ),
+    ],
+    ids=["train 2**32 seeds", "train 10001 seeds", "sweep 100001 seeds", "sweep 2 x 5001"],
+)
+def test_s21_grids_are_bounded(
+    argv: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import time
+
+    from test_bad_inputs import _refused
+
+    from stqe.cli import main
+
+    out = tmp_path / "runs"
+    t0 = time.perf_counter()
+    rc = main([*argv, "--out", str(out)])
+    assert time.perf_counter() - t0 < 10  # refused before anything is expanded or built
+    _refused(rc, capsys.readouterr().err, needle)
+    assert not out.exists()
+
+
+def test_s21_parse_seeds_counts_before_expanding() -> None:
+    from stqe.experiments.spec import MAX_RUNS, parse_seeds
+
+    assert len(parse_seeds(f"0-{MAX_RUNS - 1}")) == MAX_RUNS  # the limit itself is allowed
+    with pytest.raises(StqeError, match=r"gives 10001 runs"):
+        parse_seeds(list(range(MAX_RUNS + 1)))
+    with pytest.raises(StqeError, match=r"seed 3 is listed twice"):
+        parse_seeds("0-5,3")
+
+
+def test_t12_seed_group_checks_memory_for_every_seed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from test_bad_inputs import BASE, _refused
+
+    import stqe.config
+    from stqe.cli import main
+    from stqe.config import replay_bytes
+
+    one = replay_bytes(1000, 3, 1)  # Pendulum-v1: 3-d observations, 1-d actions
+    monkeypatch.setattr(stqe.config, "_available_memory", lambda *a: int(2.5 * one))
+    out = tmp_path / "runs"
+    rc = main(
+        [
+            "train",
+            "--out",
+            str(out),
+            *BASE,
+            "--algo",
+            "sac",
+            "--buffer-size",
+            "1000",
+            "--seeds",
+            "0-2",
+        ]
+    )
+    _refused(
+        rc,
+        capsys.readouterr().err,
+        r"replay buffers of 3 seeds x 1000 transitions need 0\.0 GiB but only 0\.0 GiB of memory "
+        r"is available; lower --buffer-size or train fewer seeds at once$",
+    )
+    assert not out.exists()  # no stub run directory
+    rc = main(
+        [
+            "train",
+            "--out",
+            str(out),
+            *BASE,
+            "--algo",
+            "sac",
+            "--buffer-size",
+            "1000",
+            "--seeds",
+            "0-1",
+        ]
+    )
+    assert rc == 0 and sorted(p.name for p in out.iterdir()) == [
+        "sac_Pendulum-v1_s0",
+        "sac_Pendulum-v1_s1",
+    ]

@@ -133,8 +133,21 @@ def run_dir_name(label: str, env: str, seed: int) -> str:
     return f"{label}/{sanitize(env)}/s{seed}"
 
 
+#: The most runs one sweep, or one ``--seeds`` group, may hold (seeds are counted before a range
+#: is expanded, so ``0-4294967295`` is refused at once).
+MAX_RUNS = 10_000
+
+
+def _too_many(count: int, where: str, what: str) -> StqeError:
+    return StqeError(
+        f"{where}: {what} gives {count} runs, more than the limit of {MAX_RUNS} "
+        "(stqe.experiments.spec.MAX_RUNS); split them over several commands"
+    )
+
+
 def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
-    """Seeds from ``"0-4"``, ``"0,2,5"``, ``"3"``, ``"0-2,7"``, an int or a list of ints."""
+    """Seeds from ``"0-4"``, ``"0,2,5"``, ``"3"``, ``"0-2,7"``, an int or a list of ints; at
+    most :data:`MAX_RUNS` of them, counted before any range is expanded."""
     if isinstance(value, bool):
         raise StqeError(f"{where}: seeds must be like '0-4', '0,2,5' or '3', got {value!r}")
     if isinstance(value, int):
@@ -145,18 +158,25 @@ def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
         items = list(value)
     else:
         raise StqeError(f"{where}: seeds must be like '0-4', '0,2,5' or '3', got {value!r}")
-    seeds: list[int] = []
-    for item in items:
-        seeds.extend(_seed_item(item, value, where))
+    if len(items) > MAX_RUNS:
+        raise _too_many(len(items), where, "the seed list")
+    bounds = [_seed_item(item, value, where) for item in items]
+    count = sum(hi - lo + 1 for lo, hi in bounds)
+    if count > MAX_RUNS:
+        raise _too_many(count, where, f"seeds {value!r:.60}")
+    seeds = [s for lo, hi in bounds for s in range(lo, hi + 1)]
     if not seeds:
         raise StqeError(f"{where}: no seeds given (e.g. '0-4')")
-    dup = sorted({s for s in seeds if seeds.count(s) > 1})
-    if dup:
-        raise StqeError(f"{where}: seed {dup[0]} is listed twice in {value!r}")
+    seen: set[int] = set()
+    for s in seeds:
+        if s in seen:
+            raise StqeError(f"{where}: seed {s} is listed twice in {value!r:.200}")
+        seen.add(s)
     return seeds
 
 
-def _seed_item(item: Any, whole: Any, where: str) -> list[int]:
+def _seed_item(item: Any, whole: Any, where: str) -> tuple[int, int]:
+    """The bounds (first, last) of one seed or range, checked against the seed range."""
     bad = StqeError(
         f"{where}: bad seeds {whole!r}; use a range '0-4', a list '0,2,5' or one seed '3' "
         f"(integers in [0, {SEED_MAX}])"
@@ -176,7 +196,7 @@ def _seed_item(item: Any, whole: Any, where: str) -> list[int]:
         raise bad
     if lo < 0 or hi > SEED_MAX:
         raise bad
-    return list(range(lo, hi + 1))
+    return lo, hi
 
 
 def check_overrides(overrides: Mapping[str, Any], where: str) -> dict[str, Any]:
@@ -259,6 +279,10 @@ def build(
         raise StqeError(f"{where}: --address is for the ray backend; add --backend ray")
     if not isinstance(out, (str, Path)) or not str(out):
         raise StqeError(f"{where}: `out` must be a directory path, got {out!r}")
+    count = len(entries) * len(envs) * len(seed_list)
+    if count > MAX_RUNS:
+        what = f"{len(entries)} algorithms x {len(envs)} envs x {len(seed_list)} seeds"
+        raise _too_many(count, where, what)
     runs: list[RunSpec] = []
     seen: dict[str, str] = {}
     for label, algo, own, own_where in entries:
