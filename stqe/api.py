@@ -217,7 +217,9 @@ class Algorithm:
                 f"cannot record video of '{env_id}': it is not a registered Gymnasium id "
                 "(record a user env with gymnasium.wrappers.RecordVideo yourself)"
             )
-        out = Path(video_dir)
+        from stqe.fsio import check_output_dir
+
+        out = check_output_dir(video_dir, "video_dir")
         prefix = name_prefix or f"{self.config.algo}_{env_id.replace('/', '-')}"
         try:
             raw = gym.make(env_id, render_mode="rgb_array")

@@ -408,6 +408,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise StqeError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.video is not None:  # a file in the way or an unwritable folder: before evaluating
+        from stqe.fsio import check_output_dir
+
+        args.video = check_output_dir(args.video, "--video")
     run = Path(args.run_dir)
     st = read_status(run if run.is_dir() else run.parent)
     target = run

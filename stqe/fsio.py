@@ -88,3 +88,34 @@ def save_npz(path: str | os.PathLike[str], **arrays: Any) -> Path:
     import numpy as np
 
     return atomic_write(path, lambda fh: np.savez(fh, **arrays))
+
+
+def check_output_dir(path: str | os.PathLike[str], flag: str) -> Path:
+    """Check that ``path`` is, or can be made, a writable directory, leaving no trace: one
+    line naming ``flag`` (e.g. ``--video``) if a file is in the way or it cannot be written.
+    Directories made for the probe are removed again (the caller's writer makes them)."""
+    out = Path(path).expanduser()
+    for p in (out, *out.parents):
+        if p.exists() and not p.is_dir():
+            where = "is a file" if p == out else f"lies under the file '{p}'"
+            raise StqeError(f"{flag} '{out}' {where}; give a directory")
+        if p.exists():
+            break
+    made = [p for p in (out, *out.parents) if not p.exists()]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=out, prefix=".write-test.")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        code = errno.errorcode.get(exc.errno or 0, "")
+        raise StqeError(
+            f"{flag} '{out}' is not writable ({exc.strerror or exc}"
+            + (f", {code}" if code else "")
+            + "); choose another directory"
+        ) from None
+    finally:
+        for p in made:  # deepest first
+            if p.is_dir():
+                p.rmdir()
+    return out

@@ -9,6 +9,7 @@ byte-identical (``tree`` hashes it before and after).
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 from typing import Any
@@ -417,3 +418,62 @@ def test_t12_seed_group_checks_memory_for_every_seed(
         "sac_Pendulum-v1_s0",
         "sac_Pendulum-v1_s1",
     ]
+
+
+# ================================================ E1c / E1d: stqe eval --video into a bad place
+def _video_target(case: str, tmp_path: Path) -> tuple[Path, str]:
+    """(--video DIR, regex of the error) of one case."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("keep me")
+    if case == "a file":
+        return blocker, rf"--video '{re.escape(str(blocker))}' is a file; give a directory$"
+    if case == "under a file":
+        out = blocker / "videos"
+        return out, rf"lies under the file '{re.escape(str(blocker))}'; give a directory$"
+    if case == "read-only folder":
+        if os.geteuid() == 0:
+            pytest.skip("root writes into a read-only folder")
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o555)
+        return ro / "videos", r"is not writable \(Permission denied, EACCES\)"
+    return Path("/sys/stqe-video"), r"--video '/sys/stqe-video' is not writable \(.*\); choose"
+
+
+@pytest.mark.parametrize("case", ["a file", "under a file", "read-only folder", "unwritable fs"])
+def test_e1_eval_video_dir_is_checked_first(
+    case: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from test_bad_inputs import BASE, _refused
+    from test_rundir import tree
+
+    import stqe.api
+    from stqe.cli import main
+
+    if case == "unwritable fs" and not Path("/sys").is_dir():
+        pytest.skip("no /sys")
+    assert main(["train", "--out", str(tmp_path / "runs"), "--name", "r", *BASE]) == 0
+    run = tmp_path / "runs" / "r"
+    video, needle = _video_target(case, tmp_path)
+    before = tree(tmp_path)
+    capsys.readouterr()
+
+    def never(*args: Any, **kw: Any) -> None:
+        raise AssertionError("the model was loaded before --video was checked")
+
+    monkeypatch.setattr(stqe.api, "load", never)
+    rc = main(["eval", str(run), "--video", str(video), "--episodes", "1", "--device", "cpu"])
+    _refused(rc, capsys.readouterr().err, needle)
+    assert tree(tmp_path) == before and not Path("/sys/stqe-video").exists()
+
+
+def test_check_output_dir_leaves_no_trace(tmp_path: Path) -> None:
+    from stqe.fsio import check_output_dir
+
+    assert check_output_dir(tmp_path / "a" / "b", "--video") == tmp_path / "a" / "b"
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "v").mkdir()
+    check_output_dir(tmp_path / "v", "--video")
+    assert list((tmp_path / "v").iterdir()) == []
