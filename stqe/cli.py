@@ -17,6 +17,7 @@ from typing import Any
 
 from stqe.config import SECTIONS
 from stqe.errors import StqeError
+from stqe.fsio import NAME_MAX
 from stqe.presets import PRESETS
 
 
@@ -166,6 +167,12 @@ def _check_name(name: str) -> str:
         raise StqeError(
             f"--name '{name}' must be a plain directory name (no '/', not '.' or '..'); "
             "use --out to choose where run directories go"
+        )
+    if len(name.encode()) > NAME_MAX - 12:  # room for _sSEED and _N suffixes
+        raise StqeError(
+            f"--name '{name[:40]}...' is {len(name.encode())} bytes; a run directory name must "
+            f"stay under the file system's {NAME_MAX} (at most {NAME_MAX - 12} for --name); "
+            "choose a shorter --name"
         )
     return name
 

@@ -19,6 +19,9 @@ from typing import IO, Any
 
 from stqe.errors import StqeError
 
+#: The longest file name (bytes) most file systems take (NAME_MAX of ext4, xfs, btrfs, tmpfs).
+NAME_MAX = 255
+
 
 def disk_error(exc: OSError, path: str | os.PathLike[str], action: str = "write") -> StqeError:
     """A one-line error naming the OS error (e.g. ENOSPC) and the path."""

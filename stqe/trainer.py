@@ -26,7 +26,7 @@ import time
 import traceback
 import warnings
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,7 @@ from stqe.envs import (
 )
 from stqe.errors import StqeError
 from stqe.evaluation import bias_probe, episode_cap, evaluate
+from stqe.fsio import NAME_MAX
 from stqe.logger import RunLogger
 from stqe.replay import ReplayBuffer
 from stqe.rundir import holds_outputs, read_config, resume_config
@@ -98,20 +99,44 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
-def prepare_run_dir(path: Path) -> Path:
-    """Create the run directory and check it is writable."""
+def prepare_run_dir(path: Path, resumed: bool = False) -> Path:
+    """Create the run directory and check it is writable. On failure the directories it made
+    are removed again and the hint fits the case: ``resumed`` runs are written in place (their
+    command takes no --out), a name too long is the --name's."""
+    made = [p for p in (path, *path.parents) if not p.exists()]
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".write-test"
         probe.write_text("ok")
         probe.unlink()
     except OSError as exc:
+        _remove_empty(made)
         if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EIO):  # another --out won't help
             raise disk_error(exc, path) from None
-        raise StqeError(
-            f"output directory '{path}' is not writable ({exc.strerror}); choose another with --out"
-        ) from None
+        raise StqeError(_not_writable(path, exc, resumed)) from None
     return path
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    """Remove the directories of ``dirs`` (deepest first) that exist and are empty."""
+    for p in dirs:
+        with suppress(OSError):
+            p.rmdir()
+
+
+def _not_writable(path: Path, exc: OSError, resumed: bool) -> str:
+    """Why ``path`` cannot be a run directory, with the one fix that can help."""
+    if exc.errno == errno.ENAMETOOLONG and len(path.name.encode()) > NAME_MAX:
+        return (
+            f"run directory name '{path.name[:40]}...' is {len(path.name.encode())} bytes, "
+            f"longer than the file system allows ({NAME_MAX}); choose a shorter --name"
+        )
+    if resumed:
+        return (
+            f"run directory '{path}' is not writable ({exc.strerror}); a resumed run is written "
+            "in place: make it writable, or copy the run directory elsewhere and resume the copy"
+        )
+    return f"output directory '{path}' is not writable ({exc.strerror}); choose another with --out"
 
 
 def holds_run(path: Path) -> bool:
@@ -254,7 +279,7 @@ class Trainer:
         # writes them again, so a status.json replaced under the run (a git checkout) heals
         self._status_fixed: dict[str, Any] = {}
         if run_dir is not None and not resumed:
-            prepare_run_dir(run_dir)
+            prepare_run_dir(run_dir, resumed=replace)
             self._lock = RunLock(run_dir)
             if replace:  # everything above passed: only now are the old outputs deleted
                 clear_run_dir(run_dir, checkpoint=True)
@@ -322,7 +347,9 @@ class Trainer:
         if write and self.run_dir is not None:
             path = self.run_dir / "config.json"
             if not path.is_file() or read_config(path) != self.cfg.to_dict():
-                save_json(self.cfg.to_dict(), prepare_run_dir(self.run_dir) / "config.json")
+                save_json(
+                    self.cfg.to_dict(), prepare_run_dir(self.run_dir, resumed=True) / "config.json"
+                )
         return steps
 
     # -------------------------------------------------------------------------------- the loop

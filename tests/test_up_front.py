@@ -477,3 +477,47 @@ def test_check_output_dir_leaves_no_trace(tmp_path: Path) -> None:
     (tmp_path / "v").mkdir()
     check_output_dir(tmp_path / "v", "--video")
     assert list((tmp_path / "v").iterdir()) == []
+
+
+# ======================================================= C9 / T11: hints that can help, no trace
+def test_t11_too_long_name_is_refused_up_front(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from test_bad_inputs import _refused, _train
+
+    err = _train(["--name", "n" * 300], tmp_path, capsys)  # asserts no --out directory is left
+    _refused(2, err, r"--name 'n{40}\.\.\.' is 300 bytes; .*choose a shorter --name$")
+    assert "--out" not in err
+
+
+def test_t11_prepare_run_dir_removes_what_it_made(tmp_path: Path) -> None:
+    from stqe.trainer import prepare_run_dir
+
+    run = tmp_path / "out" / "deeper" / ("x" * 300)
+    with pytest.raises(StqeError, match=r"is 300 bytes, longer than the file system allows "):
+        prepare_run_dir(run)
+    assert list(tmp_path.iterdir()) == []  # neither out/ nor out/deeper/ is left behind
+
+
+@pytest.mark.parametrize("checkpoint", [False, True], ids=["restart path", "continue path"])
+def test_c9_resume_hint_never_names_out(
+    checkpoint: bool, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from test_bad_inputs import BASE, _hand_made_run, _refused
+    from test_rundir import tree
+
+    from stqe.cli import main
+
+    run = tmp_path / "runs" / "r"
+    if checkpoint:
+        assert main(["train", "--out", str(run.parent), "--name", "r", *BASE]) == 0
+    else:
+        _hand_made_run(run)  # config.json only: --resume restarts it in place
+    (run / ".write-test").mkdir()  # the writability probe fails (EISDIR), not a disk error
+    before = tree(tmp_path)
+    capsys.readouterr()
+    rc = main(["train", "--resume", str(run), "--steps", "60", "--no-progress"])
+    err = capsys.readouterr().err
+    _refused(rc, err, rf"run directory '{re.escape(str(run))}' is not writable \(Is a directory\)")
+    assert "a resumed run is written in place" in err and "--out" not in err
+    assert tree(tmp_path) == before
