@@ -521,3 +521,59 @@ def test_c9_resume_hint_never_names_out(
     _refused(rc, err, rf"run directory '{re.escape(str(run))}' is not writable \(Is a directory\)")
     assert "a resumed run is written in place" in err and "--out" not in err
     assert tree(tmp_path) == before
+
+
+# ============================================= S17 / S28: a sweep's out: a file, or a home path
+@pytest.mark.parametrize("dry", [True, False], ids=["dry run", "run"])
+@pytest.mark.parametrize("how", ["--out", "toml", "under a file"])
+def test_s17_sweep_out_that_is_a_file_is_refused(
+    how: str,
+    dry: bool,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from test_bad_inputs import _refused
+    from test_rundir import tree
+
+    from stqe.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    blocker = tmp_path / "results"
+    blocker.write_text("not a directory")
+    out = blocker / "sub" if how == "under a file" else blocker
+    spec = tmp_path / "s.toml"
+    spec.write_text(f'out = "{out}"\n[algos.sac]\n')
+    argv = ["sweep", str(spec)] if how == "toml" else ["sweep", "--algos", "sac", "--out", str(out)]
+    before = tree(tmp_path)
+    rc = main([*argv, "--steps", "100", "--warmup", "10", *(["--dry-run"] if dry else [])])
+    where = "is a file" if how != "under a file" else f"lies under the file '{blocker}'"
+    name = r"--out" if how != "toml" else rf"{re.escape(str(spec))}: `out`"
+    needle = rf"{name} '{re.escape(str(out))}' {where}; give a directory for the sweep's runs$"
+    _refused(rc, capsys.readouterr().err, needle)
+    assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("how", ["--out", "toml"])
+def test_s28_sweep_out_expands_the_home_directory(
+    how: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from stqe.cli import main
+
+    home, work = tmp_path / "home", tmp_path / "work"
+    home.mkdir()
+    work.mkdir()
+    monkeypatch.setenv("HOME", str(home))
+    monkeypatch.chdir(work)
+    spec = work / "s.toml"
+    spec.write_text('out = "~/sweeps/x"\n[algos.sac]\n')
+    argv = ["sweep", str(spec)] if how == "toml" else ["sweep", "--algos", "sac", "--out", "~/y"]
+    assert main([*argv, "--steps", "100", "--warmup", "10", "--dry-run"]) == 0
+    listed = capsys.readouterr().out
+    expected = home / ("sweeps/x" if how == "toml" else "y") / "sac" / "Pendulum-v1" / "s0"
+    assert f"pending            0  {expected}\n" in listed, listed
+    assert "~" not in listed
+    assert sorted(p.name for p in work.iterdir()) == ["s.toml"]  # no literal ./~ directory
