@@ -158,6 +158,7 @@ class Algorithm:
             trainer = Trainer.resume(file, env=env, device=device, tensorboard=True)
             return target(_trainer=trainer)
         cfg.run.device = device
+        cfg.run.threads = 0  # a model file starts a new phase: this process's default threads
         if isinstance(env, str):
             cfg.run.env = env  # the id given replaces the saved one (e.g. a factory's name)
         model = target(env if env is not None else cfg.run.env, _config=cfg, tensorboard=False)

@@ -259,6 +259,8 @@ class Trainer:
             configure_cpu(r.threads)
         elif r.threads > 0:
             torch.set_num_threads(r.threads)
+        # config.json and checkpoints record the threads that ran, never 0 (as precision)
+        r.threads = torch.get_num_threads()
         seed_everything(r.seed)
         if discrete:  # the env's own first action (ShiftDiscrete adds it; predict returns it)
             self.action_start = int(getattr(self.env, "start", 0))
@@ -275,6 +277,7 @@ class Trainer:
         self.probe = ProbeStreams(r.seed, self.device)
         self.run_dir = run_dir
         self._lock: RunLock | None = None
+        self._segment_written = False
         # status, reason (and steps) of this process's last explicit status: every heartbeat
         # writes them again, so a status.json replaced under the run (a git checkout) heals
         self._status_fixed: dict[str, Any] = {}
@@ -419,6 +422,19 @@ class Trainer:
             self._lock = RunLock(self.run_dir)
         self.logger.open()  # every CSV exists from here on (cut back first when resuming)
         self._set_status("running", "", steps=end)
+        if not self._segment_written:  # one segments.jsonl row per process that trains it
+            self._record_segment()
+
+    def _record_segment(self) -> None:
+        """Append this process's row to segments.jsonl (stqe/segments.py)."""
+        from stqe.segments import append_segment, segment_row
+
+        assert self.run_dir is not None
+        row = segment_row(
+            str(self.device), torch.get_num_threads(), self.env_step, torch.__version__
+        )
+        append_segment(self.run_dir, row)
+        self._segment_written = True
 
     def step(self) -> None:
         """One environment step and its updates."""
@@ -826,7 +842,10 @@ def clear_run_dir(run_dir: Path, checkpoint: bool = False) -> None:
     ``checkpoint``): a restart from step 0."""
     import shutil
 
+    from stqe.segments import SEGMENTS_FILE  # a restart's own segment is written as it begins
+
     names = ["train.csv", "eval.csv", "calibration.csv", STATUS_FILE, MODEL_FILE, ERROR_LOG]
+    names.append(SEGMENTS_FILE)
     for name in names + ([CHECKPOINT_FILE] if checkpoint else []):
         (run_dir / name).unlink(missing_ok=True)
     for name in ("tb", "plots"):

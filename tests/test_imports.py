@@ -22,6 +22,7 @@ TORCH_FREE = (
     "stqe.config",
     "stqe.presets",
     "stqe.status",
+    "stqe.segments",
     "stqe.plotting",
     "stqe.cli",
     "stqe.experiments.spec",
@@ -38,6 +39,7 @@ TORCH_FREE = (
 #: ... and of those, the ones that read run directories only: no gymnasium either.
 GYM_FREE = (
     "stqe.status",
+    "stqe.segments",
     "stqe.experiments.stats",
     "stqe.experiments.runs",
     "stqe.experiments.dropsweep",

@@ -577,3 +577,76 @@ def test_s28_sweep_out_expands_the_home_directory(
     assert f"pending            0  {expected}\n" in listed, listed
     assert "~" not in listed
     assert sorted(p.name for p in work.iterdir()) == ["s.toml"]  # no literal ./~ directory
+
+
+# ============================================================ segments.jsonl, threads recorded
+def test_segments_one_row_per_process_and_threads_in_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+    import socket
+
+    import torch
+    from test_bad_inputs import BASE
+
+    from stqe.cli import main
+    from stqe.segments import SEGMENTS_FILE, cpu_model, read_segments
+
+    run = tmp_path / "runs" / "r"
+    # 200 steps: one Pendulum episode, so the checkpoint the resume starts from is at step 200
+    assert main(["train", "--out", str(run.parent), "--name", "r", *BASE, "--steps", "200"]) == 0
+    threads = torch.get_num_threads()
+    assert json.loads((run / "config.json").read_text())["run"]["threads"] == threads > 0
+    (first,) = read_segments(run)
+    assert set(first) == {"start", "host", "cpu_model", "torch", "threads", "device", "env_step"}
+    assert (first["host"], first["torch"], first["device"]) == (
+        socket.gethostname(),
+        torch.__version__,
+        "cpu",
+    )
+    assert (first["threads"], first["env_step"], first["cpu_model"]) == (threads, 0, cpu_model())
+    if Path("/proc/cpuinfo").is_file() and "model name" in Path("/proc/cpuinfo").read_text():
+        assert first["cpu_model"] in " ".join(Path("/proc/cpuinfo").read_text().split())
+    assert main(["train", "--resume", str(run), "--steps", "220", "--no-progress"]) == 0
+    rows = read_segments(run)
+    assert len(rows) == 2 and rows[0] == first  # the first row is never cut back or rewritten
+    status = json.loads((run / "status.json").read_text())
+    assert rows[1]["env_step"] == 200 and status["env_step"] == 220
+    lines = (run / SEGMENTS_FILE).read_text().splitlines()
+    assert [json.loads(line) for line in lines] == rows
+    assert main(["train", "--resume", str(run), "--restart", "--no-progress"]) == 0
+    assert [r["env_step"] for r in read_segments(run)] == [0]  # a restart starts a new history
+
+
+def test_api_learn_twice_is_one_segment_and_a_model_file_keeps_no_threads(tmp_path: Path) -> None:
+    import torch
+
+    from stqe.segments import read_segments
+
+    run = tmp_path / "run"
+    model = stqe.SAC(ToyEnv(), run_dir=run, tensorboard=False, **SMALL)
+    model.learn(20)
+    model.learn(20)
+    assert [r["env_step"] for r in read_segments(run)] == [0]
+    assert model.config.run.threads == torch.get_num_threads()
+    path = model.save(tmp_path / "m.pt")
+    model.close()
+    data = torch.load(path, weights_only=True)
+    assert data["config"]["run"]["threads"] == torch.get_num_threads()
+    before = torch.get_num_threads()
+    data["config"]["run"]["threads"] = before + 6  # trained on a machine with more threads
+    torch.save(data, path)
+    loaded = stqe.load(path, env=ToyEnv(), device="cpu")
+    assert torch.get_num_threads() == before  # a model file sets no threads in this process
+    assert loaded.config.run.threads == before
+    loaded.close()
+
+
+def test_append_segment_keeps_what_is_there(tmp_path: Path) -> None:
+    from stqe.segments import SEGMENTS_FILE, append_segment, read_segments
+
+    (tmp_path / SEGMENTS_FILE).write_text('{"env_step": 0}\nnot json\n{"env_step": 5}')
+    append_segment(tmp_path, {"env_step": 9})
+    assert [r["env_step"] for r in read_segments(tmp_path)] == [0, 5, 9]
+    assert (tmp_path / SEGMENTS_FILE).read_text().endswith('{"env_step": 5}\n{"env_step": 9}\n')
+    assert [p.name for p in tmp_path.iterdir()] == [SEGMENTS_FILE]  # no temporary file left
