@@ -4,7 +4,21 @@ A4/A33/A34/A35, A22/A24), predict with non-finite observations (A7), non-finite 
 (C9/T11), a report ``--out`` inside a run (R10), sweep outputs (S17/S28) and the run's segments.
 
 Every refusal is one line (rc 2 from the CLI); a refused command leaves every run directory
-byte-identical (``tree`` hashes it before and after).
+byte-identical (``tree`` hashes it before and after). Where each case is tested:
+
+- A32, A33, A34, A35 (spaces) ........... SPACE_CASES, test_spaces_refused_through_the_cli,
+  test_a33_a_flattened_observation_trains (the FlattenObservation the message names)
+- A4 (observation shape), A22/A24 (reward) DATA_CASES; valid rewards: test_valid_scalar_rewards_*
+- A7 ..................................... test_a7_predict_refuses_non_finite_observations
+- R14 .................................... test_r14_report_refuses_non_finite_returns,
+  test_r14_an_inf_never_reaches_a_threshold
+- R10 .................................... test_r10_report_out_inside_a_run_is_refused
+- S21, T12 ............................... test_s21_*, test_t12_seed_group_checks_memory_*
+- E1c, E1d ............................... test_e1_eval_video_dir_is_checked_first
+- C9, T11 ................................ test_t11_*, test_c9_resume_hint_never_names_out
+- S17, S28 ............................... test_s17_*, test_s28_*
+- segments.jsonl, threads in config.json . test_segments_*, test_api_learn_twice_*,
+  test_append_segment_keeps_what_is_there
 """
 
 from __future__ import annotations
