@@ -450,7 +450,13 @@ def _video_target(case: str, tmp_path: Path) -> tuple[Path, str]:
         ro = tmp_path / "ro"
         ro.mkdir(mode=0o555)
         return ro / "videos", r"is not writable \(Permission denied, EACCES\)"
-    return Path("/sys/stqe-video"), r"--video '/sys/stqe-video' is not writable \(.*\); choose"
+    sysfs = Path("/sys/stqe-video")
+    try:
+        sysfs.mkdir()
+    except OSError:  # sysfs takes no new directories, root or not
+        return sysfs, r"--video '/sys/stqe-video' is not writable \(.*\); choose"
+    sysfs.rmdir()
+    pytest.skip("/sys takes new directories here")
 
 
 @pytest.mark.parametrize("case", ["a file", "under a file", "read-only folder", "unwritable fs"])
