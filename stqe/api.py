@@ -103,6 +103,13 @@ class Algorithm:
                 f"predict: observation has shape {obs.shape}, expected {shape} or (n, "
                 f"{', '.join(map(str, shape))}) for a batch"
             )
+        if not np.isfinite(flat).all():
+            rows = np.flatnonzero(~np.isfinite(flat).all(axis=1)).tolist()
+            where = "" if single else f" in batch rows {rows[:5]}"
+            raise StqeError(
+                f"predict: the observation holds NaN or inf{where}; the policy's action for it "
+                "would be meaningless (check the env or the observation's preprocessing)"
+            )
         a = self.agent.act(flat, deterministic=deterministic)
         if t.spaces.discrete:  # indices 0..n−1 -> the env's own actions start..start+n−1
             idx = a.astype(np.int64) + t.action_start
@@ -151,6 +158,7 @@ class Algorithm:
             trainer = Trainer.resume(file, env=env, device=device, tensorboard=True)
             return target(_trainer=trainer)
         cfg.run.device = device
+        cfg.run.threads = 0  # a model file starts a new phase: this process's default threads
         if isinstance(env, str):
             cfg.run.env = env  # the id given replaces the saved one (e.g. a factory's name)
         model = target(env if env is not None else cfg.run.env, _config=cfg, tensorboard=False)
@@ -210,7 +218,9 @@ class Algorithm:
                 f"cannot record video of '{env_id}': it is not a registered Gymnasium id "
                 "(record a user env with gymnasium.wrappers.RecordVideo yourself)"
             )
-        out = Path(video_dir)
+        from stqe.fsio import check_output_dir
+
+        out = check_output_dir(video_dir, "video_dir")
         prefix = name_prefix or f"{self.config.algo}_{env_id.replace('/', '-')}"
         try:
             raw = gym.make(env_id, render_mode="rgb_array")

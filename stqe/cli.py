@@ -18,6 +18,7 @@ from typing import Any
 from stqe.cliflags import add_field as _add_field
 from stqe.config import SECTIONS
 from stqe.errors import StqeError
+from stqe.fsio import NAME_MAX
 from stqe.presets import PRESETS
 
 
@@ -138,6 +139,12 @@ def _check_name(name: str) -> str:
         raise StqeError(
             f"--name '{name}' must be a plain directory name (no '/', not '.' or '..'); "
             "use --out to choose where run directories go"
+        )
+    if len(name.encode()) > NAME_MAX - 12:  # room for _sSEED and _N suffixes
+        raise StqeError(
+            f"--name '{name[:40]}...' is {len(name.encode())} bytes; a run directory name must "
+            f"stay under the file system's {NAME_MAX} (at most {NAME_MAX - 12} for --name); "
+            "choose a shorter --name"
         )
     return name
 
@@ -380,6 +387,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise StqeError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.video is not None:  # a file in the way or an unwritable folder: before evaluating
+        from stqe.fsio import check_output_dir
+
+        args.video = check_output_dir(args.video, "--video")
     run = Path(args.run_dir)
     st = read_status(run if run.is_dir() else run.parent)
     target = run

@@ -26,7 +26,7 @@ import time
 import traceback
 import warnings
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +60,7 @@ from stqe.envs import (
 )
 from stqe.errors import StqeError
 from stqe.evaluation import bias_probe, episode_cap, evaluate
+from stqe.fsio import NAME_MAX
 from stqe.logger import RunLogger
 from stqe.replay import ReplayBuffer
 from stqe.rundir import holds_outputs, read_config, resume_config
@@ -99,20 +100,44 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
-def prepare_run_dir(path: Path) -> Path:
-    """Create the run directory and check it is writable."""
+def prepare_run_dir(path: Path, resumed: bool = False) -> Path:
+    """Create the run directory and check it is writable. On failure the directories it made
+    are removed again and the hint fits the case: ``resumed`` runs are written in place (their
+    command takes no --out), a name too long is the --name's."""
+    made = [p for p in (path, *path.parents) if not p.exists()]
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".write-test"
         probe.write_text("ok")
         probe.unlink()
     except OSError as exc:
+        _remove_empty(made)
         if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EIO):  # another --out won't help
             raise disk_error(exc, path) from None
-        raise StqeError(
-            f"output directory '{path}' is not writable ({exc.strerror}); choose another with --out"
-        ) from None
+        raise StqeError(_not_writable(path, exc, resumed)) from None
     return path
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    """Remove the directories of ``dirs`` (deepest first) that exist and are empty."""
+    for p in dirs:
+        with suppress(OSError):
+            p.rmdir()
+
+
+def _not_writable(path: Path, exc: OSError, resumed: bool) -> str:
+    """Why ``path`` cannot be a run directory, with the one fix that can help."""
+    if exc.errno == errno.ENAMETOOLONG and len(path.name.encode()) > NAME_MAX:
+        return (
+            f"run directory name '{path.name[:40]}...' is {len(path.name.encode())} bytes, "
+            f"longer than the file system allows ({NAME_MAX}); choose a shorter --name"
+        )
+    if resumed:
+        return (
+            f"run directory '{path}' is not writable ({exc.strerror}); a resumed run is written "
+            "in place: make it writable, or copy the run directory elsewhere and resume the copy"
+        )
+    return f"output directory '{path}' is not writable ({exc.strerror}); choose another with --out"
 
 
 def holds_run(path: Path) -> bool:
@@ -235,6 +260,8 @@ class Trainer:
             configure_cpu(r.threads)
         elif r.threads > 0:
             torch.set_num_threads(r.threads)
+        # config.json and checkpoints record the threads that ran, never 0 (as precision)
+        r.threads = torch.get_num_threads()
         seed_everything(r.seed)
         if discrete:  # the env's own first action (ShiftDiscrete adds it; predict returns it)
             self.action_start = int(getattr(self.env, "start", 0))
@@ -251,11 +278,12 @@ class Trainer:
         self.probe = ProbeStreams(r.seed, self.device)
         self.run_dir = run_dir
         self._lock: RunLock | None = None
+        self._segment_written = False
         # status, reason (and steps) of this process's last explicit status: every heartbeat
         # writes them again, so a status.json replaced under the run (a git checkout) heals
         self._status_fixed: dict[str, Any] = {}
         if run_dir is not None and not resumed:
-            prepare_run_dir(run_dir)
+            prepare_run_dir(run_dir, resumed=replace)
             self._lock = RunLock(run_dir)
             if replace:  # everything above passed: only now are the old outputs deleted
                 clear_run_dir(run_dir, checkpoint=True)
@@ -323,7 +351,9 @@ class Trainer:
         if write and self.run_dir is not None:
             path = self.run_dir / "config.json"
             if not path.is_file() or read_config(path) != self.cfg.to_dict():
-                save_json(self.cfg.to_dict(), prepare_run_dir(self.run_dir) / "config.json")
+                save_json(
+                    self.cfg.to_dict(), prepare_run_dir(self.run_dir, resumed=True) / "config.json"
+                )
         return steps
 
     # -------------------------------------------------------------------------------- the loop
@@ -393,6 +423,19 @@ class Trainer:
             self._lock = RunLock(self.run_dir)
         self.logger.open()  # every CSV exists from here on (cut back first when resuming)
         self._set_status("running", "", steps=end)
+        if not self._segment_written:  # one segments.jsonl row per process that trains it
+            self._record_segment()
+
+    def _record_segment(self) -> None:
+        """Append this process's row to segments.jsonl (stqe/segments.py)."""
+        from stqe.segments import append_segment, segment_row
+
+        assert self.run_dir is not None
+        row = segment_row(
+            str(self.device), torch.get_num_threads(), self.env_step, torch.__version__
+        )
+        append_segment(self.run_dir, row)
+        self._segment_written = True
 
     def step(self) -> None:
         """One environment step and its updates."""
@@ -420,12 +463,7 @@ class Trainer:
         else:
             action = agent.act(self._obs)
         next_obs, reward, term, trunc, _ = self.env.step(action)
-        reward = float(reward)
-        if not math.isfinite(reward):
-            raise RunFailed(
-                f"environment {self.cfg.run.env} returned a non-finite reward ({reward}) at env "
-                f"step {self.env_step + 1}; fix the environment (stqe does not train on it)"
-            )
+        reward = self._checked_reward(reward, self.env_step + 1)
         next_obs = self._checked_obs(next_obs, "observation", self.env_step + 1)
         transition = self.replay.total
         self.replay.add(self._obs, action, reward, next_obs, bool(term), bool(trunc))
@@ -474,14 +512,48 @@ class Trainer:
                 self.write_checkpoint()
 
     def _checked_obs(self, obs: Any, what: str, step: int | None = None) -> np.ndarray:
+        """The observation as an array of the observation space's shape, finite; else the run
+        stops (RunFailed) with one line naming the env, reset or the env step, and the fault."""
         arr = np.asarray(obs)
+        at = f" at env step {step}" if step is not None else " at reset"
+        if arr.shape != self.obs_shape:
+            article = "an" if what[0] in "aeiou" else "a"
+            raise RunFailed(
+                f"environment {self.cfg.run.env} returned {article} {what} of shape "
+                f"{arr.shape}{at}, expected {self.obs_shape} (its observation_space); "
+                "fix the environment"
+            )
         if arr.dtype.kind in "fc" and not np.isfinite(arr).all():
-            at = f" at env step {step}" if step is not None else " at reset"
             raise RunFailed(
                 f"environment {self.cfg.run.env} returned a non-finite {what}{at} "
                 f"({arr.ravel()[:6].tolist()}); fix the environment (stqe does not train on it)"
             )
         return arr
+
+    def _checked_reward(self, reward: Any, step: int) -> float:
+        """The reward as a float; a reward that is not a finite real scalar (None, an array of
+        shape (1,), NaN) stops the run (RunFailed) with one line naming "reward", env and step."""
+        scalar = isinstance(reward, (bool, int, float, np.bool_, np.integer, np.floating))
+        if scalar or (
+            isinstance(reward, np.ndarray) and reward.shape == () and reward.dtype.kind in "biuf"
+        ):
+            value = float(reward)
+        else:
+            got = (
+                f"an array of shape {reward.shape}"
+                if isinstance(reward, np.ndarray)
+                else f"{reward!r:.40} ({type(reward).__name__})"
+            )
+            raise RunFailed(
+                f"environment {self.cfg.run.env} returned a reward that is not a real scalar at "
+                f"env step {step}: {got}; return a float from step() (stqe does not train on it)"
+            )
+        if not math.isfinite(value):
+            raise RunFailed(
+                f"environment {self.cfg.run.env} returned a non-finite reward ({value}) at env "
+                f"step {step}; fix the environment (stqe does not train on it)"
+            )
+        return value
 
     def _diverged(self, what: str) -> TrainingDiverged:
         ckpt = (
@@ -786,7 +858,10 @@ def clear_run_dir(run_dir: Path, checkpoint: bool = False) -> None:
     ``checkpoint``): a restart from step 0."""
     import shutil
 
+    from stqe.segments import SEGMENTS_FILE  # a restart's own segment is written as it begins
+
     names = ["train.csv", "eval.csv", "calibration.csv", STATUS_FILE, MODEL_FILE, ERROR_LOG]
+    names.append(SEGMENTS_FILE)
     for name in names + ([CHECKPOINT_FILE] if checkpoint else []):
         (run_dir / name).unlink(missing_ok=True)
     for name in ("tb", "plots"):
