@@ -24,9 +24,7 @@ import json
 import math
 import os
 import shlex
-import subprocess
 from collections.abc import Iterable, Mapping, Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +47,8 @@ from stqe.experiments.figures import (
 from stqe.experiments.figures import zoom_bottom as zoom_bottom
 from stqe.experiments.markdown import _markdown
 from stqe.experiments.pairs import paired_table, parse_pairs
+from stqe.experiments.provenance import git_commit, package_version
+from stqe.experiments.published import published_table1
 from stqe.experiments.runs import (
     CALIB_REQUIRED,
     Run,
@@ -60,20 +60,6 @@ from stqe.experiments.runs import (
 )
 from stqe.fsio import save_text
 
-# seed report Table 1, p.18 (per stage: SAC, REDQ, AQE, STQE). Their STQE column is shifted by
-# 5000 steps and averages per-episode training returns; re-binned on true 10k stages it reads
-# PUBLISHED_STQE_REBINNED. Mixed protocols: shown next to ours, never compared with it.
-PUBLISHED_TABLE1: dict[str, tuple[float, float, float, float]] = {
-    "0–10k": (-340.463989, -372.834221, -143.260604, -299.041745),
-    "10–20k": (-161.146171, -162.229554, -162.155741, -149.517515),
-    "20–30k": (-123.692911, -124.368817, -126.005075, -163.167204),
-    "30–40k": (-139.469741, -142.745871, -139.251447, -143.188397),
-    "40–50k": (-154.828377, -156.711426, -153.269955, -144.306953),
-    "50–60k": (-169.512431, -173.689995, -166.713645, -146.166639),
-    "60–70k": (-138.527682, -140.055365, -133.752042, -132.978786),
-}
-PUBLISHED_STQE_REBINNED = (-855.98, -145.23, -135.02, -173.94, -136.15, -149.30, -142.85)
-PUBLISHED_LABEL = "published (seed report), not comparable: mixed protocols"
 #: Steps-to-threshold return of an env with no given value and no Gymnasium reward_threshold
 #: (Pendulum-v1 has none; −200 is this project's "learned to swing up" line).
 DEFAULT_THRESHOLD = -200.0
@@ -355,64 +341,6 @@ def _clean(obj: Any) -> Any:
 
 
 # =================================================================================== protocol
-def _version(dist: str) -> str:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return "unknown"
-
-
-DATA_MARKERS = ("status.json", "sweep.json", "report.json")  # a run, a sweep, a report
-
-
-def _is_data(path: Path, top: Path) -> bool:
-    """Whether ``path`` lies in a run, sweep or report directory below ``top`` (a directory
-    holding one of DATA_MARKERS): logs and reports, not code."""
-    return any(
-        (d / m).is_file()
-        for d in path.parents
-        if d != top and top in d.parents
-        for m in DATA_MARKERS
-    )
-
-
-def git_commit(cwd: str | os.PathLike[str] | None = None) -> str:
-    """``git rev-parse HEAD`` of the working directory (+ a dirty mark), else "unknown".
-
-    The mark means tracked files differ from that commit, leaving out files in run, sweep and
-    report directories (``_is_data``): a running sweep rewrites its runs' logs and a report its
-    own files, and those are data, not the code that made the report."""
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "HEAD", "--show-toplevel"],
-            cwd=cwd,
-            capture_output=True,
-            text=True,
-            timeout=20,
-        )
-        if head.returncode != 0:
-            return "unknown"
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=cwd,
-            capture_output=True,
-            text=True,
-            timeout=20,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    commit, top_dir = head.stdout.split("\n")[:2]
-    top = Path(top_dir).resolve()
-    changed = [
-        top / part.strip().strip('"')
-        for line in dirty.stdout.splitlines()
-        if line.strip()
-        for part in line[3:].split(" -> ")
-    ]
-    is_dirty = dirty.returncode == 0 and any(not _is_data(c, top) for c in changed)
-    return commit.strip() + (" (with uncommitted changes)" if is_dirty else "")
-
-
 def _binning_rule(width: int) -> str:
     return (
         f"an evaluation at env step s belongs to stage (a, a + {width:,}] with a a multiple of "
@@ -440,36 +368,14 @@ def protocol(
         "iqm": "interquartile mean over seeds: scipy.stats.trim_mean(x, 0.25)",
         "threshold": env_thresholds(_envs(groups), threshold),
         "commit": git_commit(),
-        "versions": {d: _version(d) for d in ("stqe", "torch", "numpy", "scipy", "matplotlib")},
+        "versions": {
+            d: package_version(d) for d in ("stqe", "torch", "numpy", "scipy", "matplotlib")
+        },
         "command": command,
     }
 
 
 # ===================================================================================== report
-def _published(table: dict[str, Any], width: int) -> dict[str, Any] | None:
-    if width != 10_000 or "Pendulum-v1" not in table:
-        return None
-    ours = {r["label"]: r["cells"].get("stqe") for r in table["Pendulum-v1"]["stages"]}
-    rows = []
-    for (label, vals), rebinned in zip(
-        PUBLISHED_TABLE1.items(), PUBLISHED_STQE_REBINNED, strict=True
-    ):
-        mine = ours.get(label)
-        rows.append(
-            {
-                "stage": label,
-                "sac": vals[0],
-                "redq": vals[1],
-                "aqe": vals[2],
-                "stqe": vals[3],
-                "stqe_rebinned": rebinned,
-                "this_report_stqe": None if mine is None else mine["mean"],
-                "this_report_stqe_n": None if mine is None else mine["n"],
-            }
-        )
-    return {"label": PUBLISHED_LABEL, "provenance": "seed report Table 1, p.18", "rows": rows}
-
-
 def build_report(
     paths: Sequence[str | os.PathLike[str]],
     threshold: Thresholds = None,
@@ -516,7 +422,7 @@ def build_report(
             "threshold": env_thresholds(_envs(groups), threshold),
             "groups": threshold_table(groups, threshold),
         },
-        "published_table1": _published(table, stage),
+        "published_table1": published_table1(table, stage),
         "drop_sweep": drop_sweep(groups),
     }
     data["fig9_zoom"] = zoom_from_data(groups, data["steps_to_threshold"]["threshold"])
