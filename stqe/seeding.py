@@ -10,6 +10,7 @@ evaluation episodes start from 64-bit reset seeds hashed from its own seed (the 
 
 from __future__ import annotations
 
+import random
 from typing import Any
 
 import numpy as np
@@ -56,3 +57,51 @@ def bitgen_state(rng: np.random.Generator) -> dict[str, Any]:
 
 def set_bitgen_state(rng: np.random.Generator, state: dict[str, Any]) -> None:
     rng.bit_generator.state = state
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's, numpy's and torch's global generators from the run seed."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def clone_state(obj: Any) -> Any:
+    """A deep copy of nested state (tensors cloned), so later updates cannot change it."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().clone()
+    if isinstance(obj, np.ndarray):
+        return obj.copy()
+    if isinstance(obj, dict):
+        return {k: clone_state(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(clone_state(v) for v in obj)
+    return obj
+
+
+def global_rng_state() -> dict[str, Any]:
+    """The global generators' state (Python, numpy, torch, CUDA) in checkpoint form."""
+    np_state = np.random.get_state(legacy=False)
+    np_state["state"] = dict(np_state["state"])
+    np_state["state"]["key"] = torch.from_numpy(np_state["state"]["key"].astype(np.int64))
+    out: dict[str, Any] = {
+        "python": random.getstate(),
+        "numpy": np_state,
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["cuda"] = torch.cuda.get_rng_state_all()
+    return out
+
+
+def set_global_rng_state(s: dict[str, Any]) -> None:
+    """Restore what :func:`global_rng_state` captured."""
+    version, internal, gauss = s["python"]
+    random.setstate((version, tuple(internal), gauss))
+    np_state = dict(s["numpy"])
+    np_state["state"] = dict(np_state["state"])
+    np_state["state"]["key"] = np.asarray(np_state["state"]["key"]).astype(np.uint32)
+    np.random.set_state(np_state)
+    torch.set_rng_state(s["torch"])
+    if "cuda" in s and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])

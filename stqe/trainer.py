@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import errno
 import math
-import random
 import signal
 import time
 import traceback
@@ -58,46 +57,26 @@ from stqe.envs import (
     stored_spaces,
     warn_no_time_limit,
 )
-from stqe.errors import StqeError
+from stqe.errors import RunFailed, RunInterrupted, StqeError, TrainingDiverged
 from stqe.evaluation import bias_probe, episode_cap, evaluate
 from stqe.fsio import NAME_MAX
 from stqe.logger import RunLogger
 from stqe.replay import ReplayBuffer
 from stqe.rundir import holds_outputs, read_config, resume_config
-from stqe.runtime import configure_cpu, resolve_precision
-from stqe.seeding import ProbeStreams, bitgen_state, eval_seeds, set_bitgen_state
+from stqe.runtime import configure_cpu, resolve_device, resolve_precision
+from stqe.seeding import (
+    ProbeStreams,
+    bitgen_state,
+    clone_state,
+    eval_seeds,
+    global_rng_state,
+    seed_everything,
+    set_bitgen_state,
+    set_global_rng_state,
+)
 from stqe.status import STATUS_FILE, RunLock, read_status, write_status
 
 ERROR_LOG = "error.log"
-
-
-class RunFailed(StqeError):
-    """The run stopped on an error (bad env data, divergence, an exception in the env)."""
-
-
-class TrainingDiverged(RunFailed):
-    """A loss or parameter became non-finite."""
-
-
-class RunInterrupted(KeyboardInterrupt):
-    """``learn`` stopped on SIGINT/SIGTERM after writing a checkpoint."""
-
-    def __init__(self, signum: int, env_step: int, checkpoint_step: int | None) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum, self.env_step, self.checkpoint_step = signum, env_step, checkpoint_step
-
-
-def resolve_device(name: str) -> torch.device:
-    """'auto' → CUDA when available, else CPU; clear error for an unusable device."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(name)
-    except RuntimeError:
-        raise StqeError(f"unknown device '{name}'; use auto, cpu or cuda[:N]") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise StqeError(f"device '{name}' requested but CUDA is not available; use --device cpu")
-    return dev
 
 
 def prepare_run_dir(path: Path, resumed: bool = False) -> Path:
@@ -143,51 +122,6 @@ def _not_writable(path: Path, exc: OSError, resumed: bool) -> str:
 def holds_run(path: Path) -> bool:
     """Whether ``path`` already holds (part of) a run: status, checkpoint, model or log rows."""
     return holds_outputs(path)
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def _clone(obj: Any) -> Any:
-    """A deep copy of nested state (tensors cloned), so later updates cannot change it."""
-    if isinstance(obj, torch.Tensor):
-        return obj.detach().clone()
-    if isinstance(obj, np.ndarray):
-        return obj.copy()
-    if isinstance(obj, dict):
-        return {k: _clone(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_clone(v) for v in obj)
-    return obj
-
-
-def _global_rng_state() -> dict[str, Any]:
-    np_state = np.random.get_state(legacy=False)
-    np_state["state"] = dict(np_state["state"])
-    np_state["state"]["key"] = torch.from_numpy(np_state["state"]["key"].astype(np.int64))
-    out: dict[str, Any] = {
-        "python": random.getstate(),
-        "numpy": np_state,
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        out["cuda"] = torch.cuda.get_rng_state_all()
-    return out
-
-
-def _set_global_rng_state(s: dict[str, Any]) -> None:
-    version, internal, gauss = s["python"]
-    random.setstate((version, tuple(internal), gauss))
-    np_state = dict(s["numpy"])
-    np_state["state"] = dict(np_state["state"])
-    np_state["state"]["key"] = np.asarray(np_state["state"]["key"]).astype(np.uint32)
-    np.random.set_state(np_state)
-    torch.set_rng_state(s["torch"])
-    if "cuda" in s and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(s["cuda"])
 
 
 @contextmanager
@@ -638,12 +572,12 @@ class Trainer:
                 "reset_seed": self._reset_seed,
                 "metrics": dict(self._metrics) if self._metrics is not None else None,
             },
-            "agent": _clone(self.agent.state_dict()),
+            "agent": clone_state(self.agent.state_dict()),
             "rng": {
-                "global": _clone(_global_rng_state()),
+                "global": clone_state(global_rng_state()),
                 "env": bitgen_state(self.env.unwrapped.np_random),
                 "action_space": bitgen_state(self.env.action_space.np_random),
-                "probe": _clone(self.probe.state_dict()),
+                "probe": clone_state(self.probe.state_dict()),
             },
             "log_rows": self.logger.rows if hasattr(self, "logger") else {},
         }
@@ -662,7 +596,7 @@ class Trainer:
         self._reset_seed = c["reset_seed"]
         self._metrics = c["metrics"]
         rng = data["rng"]
-        _set_global_rng_state(rng["global"])
+        set_global_rng_state(rng["global"])
         set_bitgen_state(self.env.unwrapped.np_random, rng["env"])
         set_bitgen_state(self.env.action_space.np_random, rng["action_space"])
         self.probe.load_state_dict(rng["probe"])
