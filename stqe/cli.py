@@ -346,7 +346,7 @@ def _restart(args: argparse.Namespace, run_dir: Path, overrides: dict[str, Any],
 def _run(runner: Any, end: int, no_progress: bool) -> int:
     """Train to env step ``end`` (one trainer, or a seed group), then report; SIGINT/SIGTERM
     end with a checkpoint and the command that resumes the run(s)."""
-    from stqe.trainer import RunInterrupted
+    from stqe.errors import RunInterrupted
 
     trainers = getattr(runner, "trainers", [runner])
     dirs = " ".join(str(t.run_dir) for t in trainers)

@@ -324,7 +324,7 @@ class SeedGroupTrainer:
 
     def run_until(self, end: int, progress_bar: bool = False) -> None:
         """Train every seed to env step ``end`` (Trainer.run_until for the group)."""
-        from stqe.trainer import run_loop
+        from stqe.lifecycle import run_loop
 
         run_loop(self.trainers, end, self.step, progress_bar)
 

@@ -73,8 +73,9 @@ def run_one(
 
         import torch
 
+        from stqe.errors import RunInterrupted
         from stqe.runtime import configure_cpu
-        from stqe.trainer import RunInterrupted, Trainer
+        from stqe.trainer import Trainer
 
         n = cfg.run.threads if cfg.run.threads > 0 else threads
         configure_cpu(n)  # denormal flush before the thread pool exists (runtime.py)
