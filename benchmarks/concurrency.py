@@ -15,6 +15,8 @@ The cases:
 - ``two, fix``: two runs side by side with stqe's defaults (``OMP_WAIT_POLICY=PASSIVE``).
 - ``alone, fix``: one run with stqe's defaults.
 - ``two, --threads 1``: for reference.
+- ``alone/two, GOMP_SPINCOUNT=10000``: libgomp's default policy with a short spin (a
+  candidate between the default spin and PASSIVE's none).
 
 The targets (the issue "A run directory never loses what it finished ... two runs on one
 machine must not crawl"):
@@ -54,6 +56,9 @@ CASES = {
     "two, fix": (2, {}, []),
     "alone, fix": (1, {}, []),
     "two, --threads 1": (2, {}, ["--threads", "1"]),
+    # libgomp's spin before a worker sleeps, shortened instead of PASSIVE's none (a candidate)
+    "alone, GOMP_SPINCOUNT=10000": (1, {"STQE_OMP_PASSIVE": "0", "GOMP_SPINCOUNT": "10000"}, []),
+    "two, GOMP_SPINCOUNT=10000": (2, {"STQE_OMP_PASSIVE": "0", "GOMP_SPINCOUNT": "10000"}, []),
 }
 
 
@@ -123,6 +128,7 @@ def main() -> None:
     p.add_argument("--windows", type=int, default=6)
     p.add_argument("--max-s", type=float, default=420.0)
     p.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    p.add_argument("--name", default="concurrency", help="results file name in benchmarks/results/")
     a = p.parse_args()
     rates: dict[str, list[list[float]]] = {c: [] for c in a.cases}
     for rep in range(a.reps):
@@ -168,12 +174,18 @@ def main() -> None:
                 if alone_old and "two, fix" in summary
                 else None
             ),
+            "two_runs_fix_vs_two_runs_old": (
+                summary["two, fix"]["aggregate_median"]
+                / summary["two, old default"]["aggregate_median"]
+                if "two, fix" in summary and "two, old default" in summary
+                else None
+            ),
             "alone_fix_vs_alone_old": alone_fix / alone_old if alone_old and alone_fix else None,
         },
     }
     OUT.mkdir(exist_ok=True)
-    (OUT / "concurrency.json").write_text(json.dumps(data, indent=2) + "\n")
-    (OUT / "concurrency.md").write_text(_markdown(data))
+    (OUT / f"{a.name}.json").write_text(json.dumps(data, indent=2) + "\n")
+    (OUT / f"{a.name}.md").write_text(_markdown(data))
     print(_markdown(data))
 
 
