@@ -93,17 +93,24 @@ def save_npz(path: str | os.PathLike[str], **arrays: Any) -> Path:
     return atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
 
-def check_output_dir(path: str | os.PathLike[str], flag: str) -> Path:
-    """Check that ``path`` is, or can be made, a writable directory, leaving no trace: one
-    line naming ``flag`` (e.g. ``--video``) if a file is in the way or it cannot be written.
-    Directories made for the probe are removed again (the caller's writer makes them)."""
+def directory_path(path: str | os.PathLike[str], name: str, hint: str) -> Path:
+    """``path`` with ``~`` expanded, refused with one line (naming ``name``, then ``hint``)
+    when a file stands where it or the nearest existing folder above it should be."""
     out = Path(path).expanduser()
     for p in (out, *out.parents):
         if p.exists() and not p.is_dir():
             where = "is a file" if p == out else f"lies under the file '{p}'"
-            raise StqeError(f"{flag} '{out}' {where}; give a directory")
+            raise StqeError(f"{name} '{out}' {where}; {hint}")
         if p.exists():
             break
+    return out
+
+
+def check_output_dir(path: str | os.PathLike[str], flag: str) -> Path:
+    """Check that ``path`` is, or can be made, a writable directory, leaving no trace: one
+    line naming ``flag`` (e.g. ``--video``) if a file is in the way or it cannot be written.
+    Directories made for the probe are removed again (the caller's writer makes them)."""
+    out = directory_path(path, flag, "give a directory")
     made = [p for p in (out, *out.parents) if not p.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -119,11 +119,6 @@ def _not_writable(path: Path, exc: OSError, resumed: bool) -> str:
     return f"output directory '{path}' is not writable ({exc.strerror}); choose another with --out"
 
 
-def holds_run(path: Path) -> bool:
-    """Whether ``path`` already holds (part of) a run: status, checkpoint, model or log rows."""
-    return holds_outputs(path)
-
-
 class Trainer:
     """Owns the environments, replay buffer, agent, logs and checkpoints of one run."""
 
@@ -159,7 +154,7 @@ class Trainer:
             check_run_length(cfg)
         resumed = _checkpoint is not None
         run_dir = Path(run_dir) if run_dir is not None else None
-        if run_dir is not None and not resumed and not replace and holds_run(run_dir):
+        if run_dir is not None and not resumed and not replace and holds_outputs(run_dir):
             st = read_status(run_dir)
             state = f" (status: {st['status']})" if st else ""
             raise StqeError(

@@ -24,6 +24,7 @@ from typing import Any
 from stqe.config import SEED_MAX, Config, apply_overrides, check_run_length, field_sections, resolve
 from stqe.envs import spaces_of
 from stqe.errors import StqeError
+from stqe.fsio import directory_path
 from stqe.presets import ALIASES, PRESETS, canonical, make_config
 
 #: Backends a sweep can run on.
@@ -279,7 +280,11 @@ def build(
         raise StqeError(f"{where}: --address is for the ray backend; add --backend ray")
     if not isinstance(out, (str, Path)) or not str(out):
         raise StqeError(f"{where}: `out` must be a directory path, got {out!r}")
-    out = check_out_dir(Path(out), "--out" if source == "flags" else f"{where}: `out`")
+    out = directory_path(
+        out,
+        "--out" if source == "flags" else f"{where}: `out`",
+        "give a directory for the sweep's runs",
+    )
     count = len(entries) * len(envs) * len(seed_list)
     if count > MAX_RUNS:
         what = f"{len(entries)} algorithms x {len(envs)} envs x {len(seed_list)} seeds"
@@ -299,19 +304,6 @@ def build(
                 runs.append(run)
     steps = cli.get("steps", common.get("steps"))
     return SweepSpec(runs, Path(out), steps, jobs, backend, address, source)
-
-
-def check_out_dir(out: Path, name: str) -> Path:
-    """The sweep's out directory with ``~`` expanded; a file in its place (or above it) is
-    refused, so the dry run never lists such a sweep as pending."""
-    out = out.expanduser()
-    for p in (out, *out.parents):
-        if p.exists() and not p.is_dir():
-            where = "is a file" if p == out else f"lies under the file '{p}'"
-            raise StqeError(f"{name} '{out}' {where}; give a directory for the sweep's runs")
-        if p.exists():
-            break
-    return out
 
 
 def _check_run(run: RunSpec, where: str) -> None:
