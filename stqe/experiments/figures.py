@@ -239,18 +239,26 @@ def _step_values(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
     return np.where(inside, y[np.clip(idx, 0, None)], np.nan)
 
 
+def _on_grid(x_y: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """(grid, values): every step any series has, and each series' step value there (NaN
+    where the series has not started or has stopped), shape (series, grid)."""
+    grid = np.array(sorted({float(s) for x, _ in x_y for s in x}))
+    return grid, np.array([_step_values(x, y, grid) for x, y in x_y]).reshape(len(x_y), grid.size)
+
+
 def _mean_over_reached(
     x_y: Sequence[tuple[np.ndarray, np.ndarray]],
 ) -> tuple[np.ndarray, np.ndarray]:
     """(grid, mean): at every step any series has, the mean over the series that cover it (as
     Fig. 8's mean is over the seeds that have each evaluation)."""
-    grid = np.array(sorted({float(s) for x, _ in x_y for s in x}))
-    if not grid.size:
-        return grid, grid
-    vals = np.array([_step_values(x, y, grid) for x, y in x_y])
+    grid, vals = _on_grid(x_y)
+    return grid, _mean_of(vals)
+
+
+def _mean_of(vals: np.ndarray) -> np.ndarray:
+    """Per grid step the mean over the series that have a value there (NaN where none has)."""
     n = np.isfinite(vals).sum(axis=0)
-    mean = np.where(n > 0, np.nansum(vals, axis=0) / np.maximum(n, 1), np.nan)
-    return grid, mean
+    return np.where(n > 0, np.nansum(vals, axis=0) / np.maximum(n, 1), np.nan)
 
 
 def fig_calibration(runs: Sequence[Run], cmap: dict[str, str], path: Path) -> Path | None:
@@ -372,16 +380,12 @@ def _range_band(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(grid, mean, low, high) over the series that reach each grid step: Fig. 12's band is
     the range over seeds (with 3 seeds a bootstrap interval is little more than that)."""
-    grid = np.array(sorted({float(s) for x, _ in x_y for s in x}))
-    if not grid.size:
-        return grid, grid, grid, grid
-    vals = np.array([_step_values(x, y, grid) for x, y in x_y])
-    n = np.isfinite(vals).sum(axis=0)
-    mean = np.where(n > 0, np.nansum(vals, axis=0) / np.maximum(n, 1), np.nan)
-    safe = np.where(np.isfinite(vals), vals, np.nan)
-    with np.errstate(all="ignore"):
-        lo = np.where(n > 0, np.nanmin(np.where(n > 0, safe, 0.0), axis=0), np.nan)
-        hi = np.where(n > 0, np.nanmax(np.where(n > 0, safe, 0.0), axis=0), np.nan)
+    grid, vals = _on_grid(x_y)
+    mean = _mean_of(vals)
+    reached = np.isfinite(vals).any(axis=0)
+    lo, hi = np.full(grid.shape, np.nan), np.full(grid.shape, np.nan)
+    lo[reached] = np.nanmin(vals[:, reached], axis=0)
+    hi[reached] = np.nanmax(vals[:, reached], axis=0)
     return grid, mean, lo, hi
 
 
