@@ -381,6 +381,8 @@ def _range_band(
     """(grid, mean, low, high) over the series that reach each grid step: Fig. 12's band is
     the range over seeds (with 3 seeds a bootstrap interval is little more than that)."""
     grid, vals = _on_grid(x_y)
+    if not grid.size:
+        return grid, grid, grid, grid
     mean = _mean_of(vals)
     reached = np.isfinite(vals).any(axis=0)
     lo, hi = np.full(grid.shape, np.nan), np.full(grid.shape, np.nan)
