@@ -24,6 +24,7 @@ import torch
 from stqe.checkpoint import CHECKPOINT_FILE, load_file
 from stqe.config import replay_bytes
 from stqe.presets import make_config
+from stqe.snapshot import capture
 from stqe.trainer import Trainer
 
 HERE = Path(__file__).resolve().parent
@@ -46,7 +47,7 @@ def measure(algo: str, env: str, filled: int, write: bool) -> dict[str, object]:
         t = Trainer(cfg, run_dir=Path(tmp) / "run", tensorboard=False)
         for _ in range(1000):
             t.step()
-        t._obs = None  # pretend the episode ended here (a checkpoint is taken at one)
+        t.run.obs = None  # pretend the episode ended here (a checkpoint is taken at one)
         real = t.replay.total
         row_bytes = replay_bytes(1, t.obs_dim, t.act_dim)
         if write:
@@ -56,7 +57,7 @@ def measure(algo: str, env: str, filled: int, write: bool) -> dict[str, object]:
                 reps = -(-filled // real)
                 field[:filled] = field[:real].repeat(reps, 1)[:filled]
             r.total = filled
-        t._boundary = t._capture()
+        t.run.boundary = capture(t.run)
         path = Path(tmp) / "run" / CHECKPOINT_FILE
         writes, loads = [], []
         for _ in range(3 if write else 1):

@@ -40,11 +40,11 @@ PARTS: list[tuple[str, tuple[str, str, str, str]]] = [
     # act() and the Polyak update are @torch.no_grad() functions: cProfile sees the decorator
     (
         "  act(): policy sample + host copy",
-        ("_contextlib.py", "decorate_context", "trainer.py", "env_part"),
+        ("_contextlib.py", "decorate_context", "loop.py", "collect"),
     ),
-    ("  env.step (Gymnasium, RescaleAction)", ("core.py", "step", "trainer.py", "env_part")),
-    ("  replay add", ("replay.py", "add", "trainer.py", "env_part")),
-    ("  update: G critic steps + actor/α", ("agent.py", "update", "trainer.py", "step")),
+    ("  env.step (Gymnasium, RescaleAction)", ("core.py", "step", "loop.py", "collect")),
+    ("  replay add", ("replay.py", "add", "loop.py", "collect")),
+    ("  update: G critic steps + actor/α", ("agent.py", "update", "loop.py", "single_update")),
     ("    replay sample indices", ("replay.py", "sample_indices", "agent.py", "update")),
     ("    replay gather", ("replay.py", "gather", "agent.py", "update")),
     ("    critic steps", ("agent.py", "critic_step", "agent.py", "update")),
@@ -62,10 +62,11 @@ PARTS: list[tuple[str, tuple[str, str, str, str]]] = [
     ("      Polyak update", ("_contextlib.py", "decorate_context", "agent.py", "critic_step")),
     ("    actor + α step", ("agent.py", "actor_step", "agent.py", "update")),
     # once per log_every / eval_every / episode / checkpoint_every steps: see "per call"
-    ("  train.csv row + status.json", ("trainer.py", "_log_train", "trainer.py", "end_step")),
-    ("  evaluation + bias probe", ("trainer.py", "evaluate_now", "trainer.py", "end_step")),
-    ("  episode-end snapshot", ("trainer.py", "_capture", "trainer.py", "end_step")),
-    ("  calibration (STQE)", ("agent.py", "maybe_calibrate", "trainer.py", "env_part")),
+    ("  train.csv row", ("loop.py", "log_train", "loop.py", "after_step")),
+    ("  status.json heartbeat", ("lifecycle.py", "on_log", "loop.py", "after_step")),
+    ("  evaluation + bias probe", ("loop.py", "evaluate_now", "loop.py", "after_step")),
+    ("  episode-end snapshot", ("snapshot.py", "capture", "loop.py", "after_step")),
+    ("  calibration (STQE)", ("agent.py", "maybe_calibrate", "loop.py", "collect")),
 ]
 
 

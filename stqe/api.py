@@ -172,8 +172,7 @@ class Algorithm:
 
         The start states come from the evaluation stream of ``seed`` (default: the run's seed),
         so with the run's own ``eval_episodes`` this repeats the start states of eval.csv."""
-        from stqe.evaluation import episode_cap, evaluate
-        from stqe.seeding import eval_seeds
+        from stqe.evaluation import evaluate_policy
 
         episodes = as_int(episodes, "episodes")
         if episodes < 1:
@@ -183,8 +182,9 @@ class Algorithm:
             if seed < 0:
                 raise StqeError(f"seed must be a non-negative integer, got {seed}")
         r, env = self.config.run, self.trainer.eval_env
-        seeds = eval_seeds(r.seed if seed is None else seed, episodes)
-        res = evaluate(self.agent, env, seeds, episode_cap(env, r.eval_max_steps))
+        res = evaluate_policy(
+            self.agent, env, r.seed if seed is None else seed, episodes, r.eval_max_steps
+        )
         return res.mean, res.std
 
     def record_video(
@@ -202,8 +202,7 @@ class Algorithm:
         from gymnasium.wrappers import RecordVideo
 
         from stqe.envs import make_env
-        from stqe.evaluation import episode_cap, evaluate
-        from stqe.seeding import eval_seeds
+        from stqe.evaluation import evaluate_policy
 
         episodes = as_int(episodes, "episodes")
         if episodes < 1:
@@ -234,8 +233,8 @@ class Algorithm:
         )
         env = make_env(rec)
         try:
-            seeds = eval_seeds(r.seed if seed is None else as_int(seed, "seed"), episodes)
-            res = evaluate(self.agent, env, seeds, episode_cap(env, r.eval_max_steps))
+            start = r.seed if seed is None else as_int(seed, "seed")
+            res = evaluate_policy(self.agent, env, start, episodes, r.eval_max_steps)
         except (ImportError, gym.error.DependencyNotInstalled) as exc:
             raise StqeError(f"cannot render '{env_id}': {exc}") from None
         finally:

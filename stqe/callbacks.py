@@ -172,13 +172,12 @@ class EvalCallback(BaseCallback):
             self.eval_env = _Prepared(self.eval_env, self.model.trainer)
 
     def _evaluate(self) -> tuple[list[float], list[int]]:
-        from stqe.evaluation import episode_cap, evaluate
-        from stqe.seeding import eval_seeds
+        from stqe.evaluation import evaluate_policy
 
         t = self.model.trainer
         env = t.eval_env if self.eval_env is None else self.eval_env.env
-        seeds = eval_seeds(t.cfg.run.seed, self.n_eval_episodes)
-        res = evaluate(t.agent, env, seeds, episode_cap(env, t.cfg.run.eval_max_steps))
+        r = t.cfg.run
+        res = evaluate_policy(t.agent, env, r.seed, self.n_eval_episodes, r.eval_max_steps)
         return list(res.returns), list(res.lengths)
 
     def _on_step(self) -> bool:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -20,7 +21,9 @@ import torch
 
 from stqe.agent import Agent
 from stqe.calibration import discounted_returns
+from stqe.config import RunConfig
 from stqe.envs import time_limit
+from stqe.seeding import ProbeStreams, eval_seeds
 
 
 @dataclass
@@ -66,6 +69,44 @@ def evaluate(
         [float(x) for x in returns],
         lengths,
     )
+
+
+def evaluate_policy(
+    agent: Agent, env: gym.Env, seed: int, episodes: int, eval_max_steps: int
+) -> EvalResult:
+    """:func:`evaluate` on the start states of the evaluation stream of ``seed``
+    (:func:`stqe.seeding.eval_seeds`), episodes cut at the env's time limit or
+    ``eval_max_steps``: the one evaluation call of the trainer, the API and EvalCallback."""
+    return evaluate(agent, env, eval_seeds(seed, episodes), episode_cap(env, eval_max_steps))
+
+
+def eval_row(agent: Agent, env: gym.Env, r: RunConfig, probe: ProbeStreams) -> dict[str, Any]:
+    """eval.csv's measured columns: the deterministic evaluation, the drop count and knob, and
+    (with ``probe_episodes``) the bias probe on the probe's own streams."""
+    res = evaluate_policy(agent, env, r.seed, r.eval_episodes, r.eval_max_steps)
+    row: dict[str, Any] = {
+        "return_mean": res.mean,
+        "return_std": res.std,
+        "return_min": res.min,
+        "return_max": res.max,
+        "episode_length": res.length,
+        "drop": agent.drop,
+        "knob": agent.knob,
+    }
+    if r.probe_episodes > 0:
+        b = bias_probe(agent, env, probe.reset_seeds(r.probe_episodes), probe.noise)
+        row.update(
+            {
+                "bias_mean": b.bias_mean,
+                "bias_std": b.bias_std,
+                "bias_mean_plain": b.bias_mean_plain,
+                "bias_std_plain": b.bias_std_plain,
+                "probe_q_mean": b.q_mean,
+                "probe_return_mean": b.return_mean,
+                "probe_pairs": b.pairs,
+            }
+        )
+    return row
 
 
 @dataclass

@@ -16,12 +16,14 @@ import contextlib
 import csv
 import math
 import os
+import time
 import warnings
 from pathlib import Path
 from typing import Any
 
-from stqe.checkpoint import disk_error, save_bytes
+from stqe.config import Config
 from stqe.errors import StqeError
+from stqe.fsio import disk_error, save_bytes
 
 
 def cut_csv(path: Path, fields: tuple[str, ...], rows: int) -> None:
@@ -242,3 +244,33 @@ class RunLogger:
             self._tb.flush()
             self._tb.close()
             self._tb = None
+
+
+def calib_columns(cfg: Config) -> tuple[str, ...]:
+    """calibration.csv's columns beyond the ACC ones: ``tail_weight`` with ``calib_tail``
+    (default runs keep the original header, so their files stay byte-identical)."""
+    return ("tail_weight",) if cfg.calibrator.calib_tail != "none" else ()
+
+
+class Throughput:
+    """Wall time since the run's process began, and env/gradient steps per second over the
+    window since the last train.csv row."""
+
+    def __init__(self) -> None:
+        self.start = self.window = time.perf_counter()
+        self.grad_steps = self.env_steps = 0
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start
+
+    def take(self) -> dict[str, float]:
+        """The rates and wall time of train.csv's row; starts a new window."""
+        now = time.perf_counter()
+        dt = max(now - self.window, 1e-9)
+        row = {
+            "grad_updates_per_s": self.grad_steps / dt,
+            "env_steps_per_s": self.env_steps / dt,
+            "wall_time": now - self.start,
+        }
+        self.window, self.grad_steps, self.env_steps = now, 0, 0
+        return row

@@ -281,20 +281,39 @@ class SeedGroup:
         return [v.detach() for v in actor_losses], entropy
 
 
+class GroupUpdate:
+    """The update of a seed group for :func:`stqe.loop.train` (a ``loop.Update``): the
+    ``SeedGroup`` forms at the first call, when the agents' tensors become slices of the
+    group's."""
+
+    def __init__(self) -> None:
+        self.group: SeedGroup | None = None
+
+    def __call__(self, runs: list[Any]) -> list[dict[str, Tensor]]:
+        if self.group is None:
+            self.group = SeedGroup([r.agent for r in runs])
+        return self.group.update([r.replay for r in runs])
+
+
 class SeedGroupTrainer:
-    """Trainers of one config and S seeds stepped in lock-step, updates batched by a
-    ``SeedGroup``; each trainer keeps its own env, buffer, logs and run directory.
+    """Trainers of one config and S seeds stepped in lock-step by the one loop
+    (stqe/loop.py) with the group's batched update; each trainer keeps its own env, buffer,
+    logs and run directory.
 
     Resumed runs may stand at different env steps: a checkpoint holds an episode end, and with
     episodes of different lengths the seeds' last episode ends differ. Until they are level,
-    ``step`` advances only the seeds that lag, each with its own single-run update (which a
+    the loop advances only the seeds that lag, each with its own single-run update (which a
     group update reproduces), then the group forms and steps them together; so a group resumed
     from any set of checkpoints continues as the uninterrupted runs would."""
 
     def __init__(self, trainers: list[Any]) -> None:
         check_group([t.agent for t in trainers], [f"'{t.run_dir}'" for t in trainers])
         self.trainers = trainers
-        self.group: SeedGroup | None = None
+        self.update = GroupUpdate()
+
+    @property
+    def group(self) -> SeedGroup | None:
+        return self.update.group
 
     @property
     def env_step(self) -> int:
@@ -304,29 +323,20 @@ class SeedGroupTrainer:
     def step(self) -> None:
         """One env step of every seed, the updates in one batched pass (or, while the seeds
         are not level, one single-run step of each seed that lags)."""
-        lead = max(t.env_step for t in self.trainers)
-        lagging = [t for t in self.trainers if t.env_step < lead]
-        if lagging:
-            for t in lagging:
-                t.step()
-            return
-        due = [t.env_part() for t in self.trainers]
-        if any(due):
-            if not all(due):
-                raise StqeError("the seeds of a group fell out of lock-step (replay sizes differ)")
-            if self.group is None:  # the agents' tensors become slices of the group's
-                self.group = SeedGroup([t.agent for t in self.trainers])
-            metrics = self.group.update([t.replay for t in self.trainers])
-            for t, m in zip(self.trainers, metrics, strict=True):
-                t.take_metrics(m)
-        for t in self.trainers:
-            t.end_step()
+        from stqe.lifecycle import FileHooks
+        from stqe.loop import step
+
+        step(
+            [t.run for t in self.trainers], self.update, FileHooks([t.files for t in self.trainers])
+        )
 
     def run_until(self, end: int, progress_bar: bool = False) -> None:
         """Train every seed to env step ``end`` (Trainer.run_until for the group)."""
         from stqe.lifecycle import run_loop
 
-        run_loop(self.trainers, end, self.step, progress_bar)
+        for t in self.trainers:
+            t.warn_new_phase()
+        run_loop([t.files for t in self.trainers], end, self.update, progress_bar)
 
     def close(self) -> None:
         for t in self.trainers:
@@ -345,7 +355,8 @@ def seed_group(
     from stqe.config import check_buffer_memory
     from stqe.envs import spaces_of
     from stqe.presets import make_config
-    from stqe.trainer import Trainer, resolve_device
+    from stqe.runtime import resolve_device
+    from stqe.trainer import Trainer
 
     # refuse what check_group would refuse before any run directory is made
     cfgs = [make_config(algo, env, **overrides, seed=seed) for seed in seeds]

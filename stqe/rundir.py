@@ -28,16 +28,22 @@ imports no training code.
 
 from __future__ import annotations
 
+import errno
 import json
+import shutil
+from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from stqe.config import SECTIONS, Config
 from stqe.errors import StqeError
+from stqe.fsio import NAME_MAX, disk_error
+from stqe.segments import SEGMENTS_FILE
 from stqe.status import STATUS_FILE, is_locked, read_status
 
 CONFIG_FILE, CHECKPOINT_FILE, MODEL_FILE = "config.json", "checkpoint.pt", "model.pt"
+ERROR_LOG = "error.log"  # a failed run's traceback
 #: Files a run writes (outputs); each must be a regular file if it exists.
 OUTPUT_FILES = (
     STATUS_FILE,
@@ -228,6 +234,57 @@ def holds_outputs(path: Path) -> bool:
         (path / f"{n}.csv").is_file() and (path / f"{n}.csv").stat().st_size > 0
         for n in ("train", "eval", "calibration")
     )
+
+
+def prepare_run_dir(path: Path, resumed: bool = False) -> Path:
+    """Create the run directory and check it is writable. On failure the directories it made
+    are removed again and the hint fits the case: ``resumed`` runs are written in place (their
+    command takes no --out), a name too long is the --name's."""
+    made = [p for p in (path, *path.parents) if not p.exists()]
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as exc:
+        _remove_empty(made)
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EIO):  # another --out won't help
+            raise disk_error(exc, path) from None
+        raise StqeError(_not_writable(path, exc, resumed)) from None
+    return path
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    """Remove the directories of ``dirs`` (deepest first) that exist and are empty."""
+    for p in dirs:
+        with suppress(OSError):
+            p.rmdir()
+
+
+def _not_writable(path: Path, exc: OSError, resumed: bool) -> str:
+    """Why ``path`` cannot be a run directory, with the one fix that can help."""
+    if exc.errno == errno.ENAMETOOLONG and len(path.name.encode()) > NAME_MAX:
+        return (
+            f"run directory name '{path.name[:40]}...' is {len(path.name.encode())} bytes, "
+            f"longer than the file system allows ({NAME_MAX}); choose a shorter --name"
+        )
+    if resumed:
+        return (
+            f"run directory '{path}' is not writable ({exc.strerror}); a resumed run is written "
+            "in place: make it writable, or copy the run directory elsewhere and resume the copy"
+        )
+    return f"output directory '{path}' is not writable ({exc.strerror}); choose another with --out"
+
+
+def clear_run_dir(run_dir: Path, checkpoint: bool = False) -> None:
+    """Remove a run's outputs but its config.json (and its checkpoint.pt unless
+    ``checkpoint``): a restart from step 0."""
+    names = ["train.csv", "eval.csv", "calibration.csv", STATUS_FILE, MODEL_FILE, ERROR_LOG]
+    names.append(SEGMENTS_FILE)  # a restart's own segment is written as it begins
+    for name in names + ([CHECKPOINT_FILE] if checkpoint else []):
+        (run_dir / name).unlink(missing_ok=True)
+    for name in ("tb", "plots"):
+        shutil.rmtree(run_dir / name, ignore_errors=True)
 
 
 def _exists_not_file(p: Path) -> bool:
