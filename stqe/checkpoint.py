@@ -7,7 +7,7 @@ Two torch files, both loaded with ``weights_only=True`` (docs/checkpoints.md):
 - ``model.pt`` (``MODEL_FORMAT``): config, networks, optimisers, temperature and the drop knob:
   what ``eval`` and ``predict`` need, and a warm start for a new training phase.
 - ``checkpoint.pt`` (``CHECKPOINT_FORMAT``): the whole training state at an episode end
-  (trainer.py), from which ``stqe train --resume`` continues bit for bit.
+  (stqe/snapshot.py), from which ``stqe train --resume`` continues bit for bit.
 Both hold only tensors, numbers, strings, bools, None, lists, tuples and dicts, and are read with
 ``torch.load(weights_only=True)``: a file that needs anything else (a pickled object that would
 run code on load) is refused with one line.
