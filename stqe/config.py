@@ -4,19 +4,24 @@ Every field has a help text (the CLI's ``--help`` is generated from it) and a un
 sections, so ``AQE("Pendulum-v1", utd=10)`` and ``stqe train --utd 10`` address the same field.
 Derived defaults (``None``) are resolved against the environment in :func:`resolve`
 (ALGORITHMS.md §1: target entropy −dim(A); §6.2: κ₀ = ⌈N/2⌉; §5: d_max = 5 of 25 atoms).
+The value and rule checks live in :mod:`stqe.checks`, the replay buffer's memory check in
+:mod:`stqe.memory`; ``as_int``, ``check_run_length``, ``check_buffer_memory`` and
+``replay_bytes`` are importable from here too.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
+from stqe.checks import as_int as as_int
+from stqe.checks import check_discrete, check_drop, check_finite, check_value, positive
+from stqe.checks import check_run_length as check_run_length
 from stqe.errors import StqeError
+from stqe.memory import check_buffer_memory as check_buffer_memory
+from stqe.memory import replay_bytes as replay_bytes
 
 #: numpy's seed range (``np.random.seed`` accepts [0, 2**32 - 1]).
 SEED_MAX = 2**32 - 1
@@ -254,67 +259,6 @@ def _fields() -> dict[str, dataclasses.Field[Any]]:
     return {f.name: f for typ in SECTIONS.values() for f in dataclasses.fields(typ)}
 
 
-def _got(value: Any) -> str:
-    return f"got {value!r} ({type(value).__name__})"
-
-
-def as_int(value: Any, name: str) -> int:
-    """``value`` as a plain int: ints and numpy integers pass; bools, floats and strings raise."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise StqeError(f"{name} must be an integer, {_got(value)}")
-    return int(value)
-
-
-def _as_float(value: Any, name: str) -> float:
-    """``value`` as a plain float: ints, floats and numpy numbers pass; bools and strings raise."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(
-        value, (int, float, np.integer, np.floating)
-    ):
-        raise StqeError(f"{name} must be a number, {_got(value)}")
-    try:
-        return float(value)
-    except OverflowError:
-        raise StqeError(f"{name} must be a finite number, got {value!r}") from None
-
-
-def check_value(f: dataclasses.Field[Any], value: Any) -> Any:
-    """``value`` checked against field ``f``'s annotation and choices, as a plain Python value.
-
-    int: int or numpy integer (not bool); float: any real number (not bool); str: str; bool:
-    bool or numpy bool; list[int]: a list or tuple of integers; None only where annotated.
-    """
-    name, parts = f.name, [p.strip() for p in str(f.type).split("|")]
-    base = next(p for p in parts if p != "None")
-    if value is None:
-        if "None" in parts:
-            return None
-        raise StqeError(f"{name} must not be None; give a {base} value")
-    if base == "int":
-        out: Any = as_int(value, name)
-    elif base == "float":
-        out = _as_float(value, name)
-    elif base == "bool":
-        if not isinstance(value, (bool, np.bool_)):
-            raise StqeError(f"{name} must be true or false (a bool), {_got(value)}")
-        out = bool(value)
-    elif base == "str":
-        if not isinstance(value, str):
-            raise StqeError(f"{name} must be a string, {_got(value)}")
-        out = str(value)
-    elif base == "list[int]":
-        if not isinstance(value, (list, tuple)) or any(
-            isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) for v in value
-        ):
-            raise StqeError(f"{name} must be a list of integers, {_got(value)}")
-        out = [int(v) for v in value]
-    else:  # a new annotation kind: keep the value as given
-        out = value
-    choices = f.metadata.get("choices")
-    if choices is not None and out not in choices:
-        raise StqeError(f"{name} must be one of {', '.join(map(str, choices))}, got {out!r}")
-    return out
-
-
 def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
     """Set fields by flat name (``utd``) or dotted name (``optim.utd``); unknown names raise.
 
@@ -358,25 +302,25 @@ def resolve(cfg: Config, act_dim: int, discrete: bool = False) -> Resolved:
 
     ``act_dim``: action dimensions, or the number of actions n when ``discrete``."""
     c, t, k, o, r = cfg.critic, cfg.target, cfg.calibrator, cfg.optim, cfg.run
-    _check_finite(cfg)
+    check_finite(cfg)
     if not 0 <= r.seed <= SEED_MAX:
         raise StqeError(f"seed must lie in [0, {SEED_MAX}] (numpy's seed range), got {r.seed}")
-    _positive(c.ensemble_size, "ensemble_size")
-    _positive(c.outputs, "outputs")
+    positive(c.ensemble_size, "ensemble_size")
+    positive(c.outputs, "outputs")
     for name, hidden in (("critic_hidden", c.critic_hidden), ("actor_hidden", o.actor_hidden)):
         if not hidden or any(int(h) < 1 for h in hidden):
             raise StqeError(f"{name} must be a non-empty list of positive widths, got {hidden}")
     for name in ("batch_size", "utd", "buffer_size"):
-        _positive(getattr(o, name), name)
+        positive(getattr(o, name), name)
     if o.buffer_size < o.batch_size:
         raise StqeError(
             f"buffer_size ({o.buffer_size}) is smaller than batch_size ({o.batch_size}): the "
             "buffer could never fill one minibatch, so no gradient step would run; raise "
             "--buffer-size or lower --batch-size"
         )
-    _positive(r.steps, "steps", "the number of environment steps to train")
+    positive(r.steps, "steps", "the number of environment steps to train")
     for name in ("eval_every", "eval_episodes", "log_every", "eval_max_steps", "checkpoint_every"):
-        _positive(getattr(r, name), name)
+        positive(getattr(r, name), name)
     if r.warmup < 0 or r.probe_episodes < 0:
         raise StqeError("warmup and probe_episodes must be >= 0")
     if r.threads < 0:
@@ -394,7 +338,7 @@ def resolve(cfg: Config, act_dim: int, discrete: bool = False) -> Resolved:
         )
     e, kk = c.ensemble_size, c.outputs
     pooled = e * kk
-    _check_drop(cfg, pooled)
+    check_drop(cfg, pooled)
     if t.rule == "mean_of_lowest":
         knob_max, knob_scale = float(pooled - 1), 1.0
         knob_init = float(math.ceil(pooled / 2))
@@ -439,7 +383,7 @@ def resolve(cfg: Config, act_dim: int, discrete: bool = False) -> Resolved:
                 f"({o.buffer_size}) so the calibration pairs are still stored"
             )
     if discrete:
-        _check_discrete(cfg, act_dim)
+        check_discrete(cfg, act_dim)
     if o.target_entropy is not None:
         te = float(o.target_entropy)
     elif discrete:
@@ -447,150 +391,3 @@ def resolve(cfg: Config, act_dim: int, discrete: bool = False) -> Resolved:
     else:
         te = -float(act_dim)
     return Resolved(te, knob_init, knob_max, knob_scale)
-
-
-def _check_discrete(cfg: Config, n: int) -> None:
-    """Discrete actions (ALGORITHMS.md §1–3 per action): scalar rules only."""
-    o = cfg.optim
-    if cfg.target.rule == "truncated_quantiles":
-        raise StqeError(
-            f"{cfg.algo} (truncated_quantiles) does not support discrete action spaces: the "
-            "soft value of a categorical policy mixes the per-action quantile targets, which "
-            "TQC's sorted atom target does not define; use sac, redq, aqe or stqe for a "
-            "Discrete env"
-        )
-    if not 0.0 < o.target_entropy_scale <= 1.0:
-        raise StqeError(
-            f"target_entropy_scale must lie in (0, 1] (a fraction of log(n), the entropy of the "
-            f"uniform policy), got {o.target_entropy_scale}"
-        )
-    if o.target_entropy is not None and o.target_entropy >= math.log(n) and n > 1:
-        raise StqeError(
-            f"target_entropy {o.target_entropy} is not below log({n}) = {math.log(n):.4f}, the "
-            "highest entropy a policy over these actions can have, so alpha would grow without "
-            "bound; leave it unset (target_entropy_scale*log(n)) or lower it"
-        )
-
-
-def _check_finite(cfg: Config) -> None:
-    """Every float field (generically, by annotation) must be finite where it is set."""
-    for typ_name in SECTIONS:
-        section = getattr(cfg, typ_name)
-        for f in dataclasses.fields(section):
-            if not str(f.type).startswith("float"):
-                continue
-            value = getattr(section, f.name)
-            if value is not None and not math.isfinite(_as_float(value, f.name)):
-                raise StqeError(f"{f.name} must be a finite number, got {value!r}")
-
-
-def _check_drop(cfg: Config, pooled: int) -> None:
-    """Drop rules: STQE takes no ``drop``, AQE a whole one; the calibrator needs E·outputs ≥ 2."""
-    t, k, c = cfg.target, cfg.calibrator, cfg.critic
-    if t.rule == "mean_of_lowest" and k.calibrate and t.drop != 0:
-        raise StqeError(
-            f"drop={t.drop:g} is not used by STQE (mean_of_lowest with calibrate=True tunes the "
-            "drop count online); remove --drop and set its start value with --calib-init "
-            "(default ceil(ensemble_size*outputs/2))"
-        )
-    if t.rule == "mean_of_lowest" and not k.calibrate and t.drop != int(t.drop):
-        raise StqeError(
-            f"drop={t.drop:g} must be a whole number for mean_of_lowest without the calibrator "
-            f"(AQE drops that many of the pooled target values); use --drop {math.floor(t.drop)} "
-            f"or {math.ceil(t.drop)}"
-        )
-    if k.calibrate and t.rule in _CALIBRATED and pooled < 2:
-        raise StqeError(
-            f"{_CALIBRATED[t.rule]} with the calibrator needs ensemble_size*outputs >= 2 target "
-            f"values (it tunes how many to drop and keeps at least one), got ensemble_size="
-            f"{c.ensemble_size} x outputs={c.outputs} = {pooled}; raise --ensemble-size or "
-            "--outputs"
-        )
-
-
-_CALIBRATED = {
-    "mean_of_lowest": "STQE/mean_of_lowest",
-    "truncated_quantiles": "ACC-TQC/truncated_quantiles",
-}
-
-
-def check_run_length(cfg: Config) -> None:
-    """A fixed-length run (the CLI's ``--steps``) must reach its first gradient step.
-
-    Not part of :func:`resolve`: the API's ``learn(n)`` has no fixed total. A non-positive
-    ``steps`` is reported as such (resolve's message), not as a warm-up problem.
-    """
-    w, n = cfg.run.warmup, cfg.run.steps
-    _positive(n, "steps", "the number of environment steps to train")
-    if w >= n:
-        raise StqeError(
-            f"warmup ({w}) >= steps ({n}): this run would end before its first gradient step; "
-            "lower --warmup or raise --steps"
-        )
-
-
-def replay_bytes(buffer_size: int, obs_dim: int, act_dim: int) -> int:
-    """Bytes of the float32 replay buffer: obs, act, rew, next_obs, terminated, truncated."""
-    return int(buffer_size) * (2 * int(obs_dim) + int(act_dim) + 3) * 4
-
-
-def _available_memory(device_type: str, device: str = "") -> int | None:
-    """Free memory in bytes on ``device_type`` (cpu: MemAvailable; cuda: mem_get_info), or None."""
-    if device_type == "cpu":
-        try:
-            with open("/proc/meminfo") as fh:
-                for line in fh:
-                    if line.startswith("MemAvailable:"):
-                        return int(line.split()[1]) * 1024
-        except (OSError, ValueError, IndexError):
-            pass
-        try:
-            return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
-        except (AttributeError, OSError, ValueError):
-            return None
-    if device_type == "cuda":
-        try:
-            import torch
-
-            index = int(device.split(":", 1)[1]) if device.startswith("cuda:") else None
-            return int(torch.cuda.mem_get_info(index)[0])
-        except (ImportError, RuntimeError, AssertionError, ValueError):
-            return None
-    return None
-
-
-def check_buffer_memory(
-    cfg: Config,
-    obs_dim: int,
-    act_dim: int,
-    device_type: str,
-    available: int | None = None,
-    copies: int = 1,
-) -> None:
-    """Refuse a replay buffer (``copies`` of them: the seeds of one ``--seeds`` group) larger
-    than the free memory of its device.
-
-    ``available`` (bytes) overrides the measured free memory (tests); when it cannot be measured
-    the check is skipped.
-    """
-    n = cfg.optim.buffer_size
-    need = copies * replay_bytes(n, obs_dim, act_dim)
-    if available is None:
-        available = _available_memory(device_type, cfg.run.device)
-    if available is None or need <= available:
-        return
-    what = f"replay buffer of {n} transitions needs"
-    fix = "lower --buffer-size"
-    if copies > 1:
-        what = f"replay buffers of {copies} seeds x {n} transitions need"
-        fix = "lower --buffer-size or train fewer seeds at once"
-    raise StqeError(
-        f"{what} {need / 2**30:.1f} GiB but only {available / 2**30:.1f} GiB of memory is "
-        f"available; {fix}"
-    )
-
-
-def _positive(value: Any, name: str, what: str = "") -> None:
-    if not isinstance(value, (int, float)) or value < 1:
-        extra = f" ({what})" if what else ""
-        raise StqeError(f"{name} must be a positive integer{extra}, got {value!r}")

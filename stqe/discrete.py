@@ -21,7 +21,7 @@ at the taken actions. With ``calib_soft_return`` the entropy bonus of a taken ac
 −α·log π(a|s) of the categorical policy (uniform warm-up actions: α·log n); the bootstrapped tail
 (``calib_tail``) is the exact V̂(s_T) = Σ_a π(a|s_T)(Q̄(s_T, a) − α log π(a|s_T)), Q̄ the mean of
 all target critics, without the −α log π term when the return is plain. TQC and ACC-TQC are
-refused (config.py ``_check_discrete``).
+refused (checks.py ``check_discrete``).
 """
 
 from __future__ import annotations

@@ -19,6 +19,8 @@ TORCH_FREE = (
     "stqe",
     "stqe.errors",
     "stqe.omp",
+    "stqe.checks",
+    "stqe.memory",
     "stqe.config",
     "stqe.presets",
     "stqe.status",
@@ -38,6 +40,8 @@ TORCH_FREE = (
 )
 #: ... and of those, the ones that read run directories only: no gymnasium either.
 GYM_FREE = (
+    "stqe.checks",
+    "stqe.memory",
     "stqe.status",
     "stqe.segments",
     "stqe.experiments.stats",

@@ -386,12 +386,12 @@ def test_t12_seed_group_checks_memory_for_every_seed(
 ) -> None:
     from test_bad_inputs import BASE, _refused
 
-    import stqe.config
+    import stqe.memory
     from stqe.cli import main
     from stqe.config import replay_bytes
 
     one = replay_bytes(1000, 3, 1)  # Pendulum-v1: 3-d observations, 1-d actions
-    monkeypatch.setattr(stqe.config, "_available_memory", lambda *a: int(2.5 * one))
+    monkeypatch.setattr(stqe.memory, "_available_memory", lambda *a: int(2.5 * one))
     out = tmp_path / "runs"
     rc = main(
         [
