@@ -27,6 +27,8 @@ TORCH_FREE = (
     "stqe.segments",
     "stqe.plotting",
     "stqe.cli",
+    "stqe.experiments.grid",
+    "stqe.experiments.spec_toml",
     "stqe.experiments.spec",
     "stqe.experiments.sweep",
     "stqe.experiments.progress",
