@@ -30,6 +30,7 @@ TORCH_FREE = (
     "stqe.experiments.grid",
     "stqe.experiments.spec_toml",
     "stqe.experiments.spec",
+    "stqe.experiments.sweeper",
     "stqe.experiments.sweep",
     "stqe.experiments.progress",
     "stqe.experiments.stats",
