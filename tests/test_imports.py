@@ -39,6 +39,7 @@ TORCH_FREE = (
     "stqe.experiments.dropsweep",
     "stqe.experiments.figures",
     "stqe.experiments.markdown",
+    "stqe.experiments.tables",
     "stqe.experiments.report",
 )
 #: ... and of those, the ones that read run directories only: no gymnasium either.
@@ -52,6 +53,7 @@ GYM_FREE = (
     "stqe.experiments.dropsweep",
     "stqe.experiments.figures",
     "stqe.experiments.markdown",
+    "stqe.experiments.tables",
     "stqe.experiments.report",
 )
 

@@ -590,10 +590,10 @@ def test_cli_hook(sweep: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str
 
 # ------------------------------------------------------------------------ no training code
 def test_report_imports_no_training_code() -> None:
-    """report and stats import only the torch-free stack (the layers themselves are import-linter
-    contracts in pyproject.toml; tests/test_imports.py imports the real package)."""
+    """report, its tables and stats import only the torch-free stack (the layers themselves are
+    import-linter contracts in pyproject.toml; tests/test_imports.py imports the real package)."""
     allowed = {"stqe.errors", "stqe.status", "stqe.fsio", "stqe.experiments"}
-    for mod in ("report", "stats"):
+    for mod in ("report", "tables", "stats"):
         tree = ast.parse((REPO / "stqe" / "experiments" / f"{mod}.py").read_text())
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):

@@ -19,7 +19,7 @@ t-test does not. The sign test assumes nothing about the shape of the difference
 but cannot reach p < 0.05 with fewer than 6 pairs (5 of 5 gives p = 0.0625); it is shown, not
 used in the verdict.
 
-Reads only the stage table (``report.stage_table``) built from run directories.
+Reads only the stage table (``tables.stage_table``) built from run directories.
 """
 
 from __future__ import annotations
