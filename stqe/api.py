@@ -15,7 +15,7 @@ from stqe.config import Config, as_int
 from stqe.envs import EnvSpec, env_name, is_registered
 from stqe.errors import StqeError
 from stqe.presets import make_config
-from stqe.rundir import check_file_env
+from stqe.rundir import check_file_env, env_component
 from stqe.trainer import Trainer, load_agent_state
 
 
@@ -221,7 +221,7 @@ class Algorithm:
         from stqe.fsio import check_output_dir
 
         out = check_output_dir(video_dir, "video_dir")
-        prefix = name_prefix or f"{self.config.algo}_{env_id.replace('/', '-')}"
+        prefix = name_prefix or f"{self.config.algo}_{env_component(env_id)}"
         try:
             raw = gym.make(env_id, render_mode="rgb_array")
         except Exception as exc:

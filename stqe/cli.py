@@ -155,6 +155,7 @@ RESUME_FLAGS = {"steps", "device", "threads", "env"}
 
 def cmd_train(args: argparse.Namespace) -> int:
     from stqe.presets import canonical, make_config
+    from stqe.rundir import run_name
     from stqe.trainer import Trainer
 
     fields = {f.name for typ in SECTIONS.values() for f in dataclasses.fields(typ)}
@@ -173,7 +174,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         return _train_seeds(args, algo, overrides)
     cfg = make_config(algo, overrides.pop("env", "Pendulum-v1"), **overrides)
     name = _check_name(args.name) if args.name is not None else None
-    name = name or f"{algo}_{cfg.run.env.replace('/', '-')}_s{cfg.run.seed}"
+    name = name or run_name(algo, cfg.run.env, cfg.run.seed)
     run_dir = _unique_dir(Path(args.out), name)
     trainer = Trainer(cfg, run_dir=run_dir, check_length=True)
     print(

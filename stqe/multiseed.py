@@ -345,6 +345,7 @@ def seed_group(
     from stqe.config import check_buffer_memory
     from stqe.envs import spaces_of
     from stqe.presets import make_config
+    from stqe.rundir import run_name
     from stqe.trainer import Trainer, resolve_device
 
     # refuse what check_group would refuse before any run directory is made
@@ -360,7 +361,7 @@ def seed_group(
     trainers: list[Trainer] = []
     try:
         for seed, cfg in zip(seeds, cfgs, strict=True):
-            name = f"{algo}_{cfg.run.env.replace('/', '-')}_s{seed}"
+            name = run_name(algo, cfg.run.env, seed)
             trainers.append(Trainer(cfg, run_dir=run_dir(name, seed), check_length=True))
         return SeedGroupTrainer(trainers)
     except BaseException:

@@ -24,11 +24,15 @@ resume   checkpoint.pt present and more steps to go
 ``stqe train --resume``, the sweep's plan and :func:`stqe.experiments.runner.run_one` all call
 :func:`decide` and only carry out its answer (docs/checkpoints.md, docs/sweep.md). This module
 imports no training code.
+
+A run directory's name takes its env id through :func:`env_component`, the one rule for
+``stqe train`` (:func:`run_name`), seed groups, the API's video names and ``stqe sweep``.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +54,20 @@ OUTPUT_FILES = (
 #: Fields that may differ from an existing run's config.json (``steps`` may also grow).
 RUNTIME_FIELDS = ("device", "threads")
 ACTIONS = ("skip", "resume", "restart", "start", "busy", "refuse")
+#: What an env id may keep in a path component; any other character becomes '-'.
+_UNSAFE = re.compile(r"[^A-Za-z0-9_.+-]")
+
+
+def env_component(env: str) -> str:
+    """A path component for an env id (``ALE/Pong-v5`` → ``ALE-Pong-v5``, ``mod:Env-v0`` →
+    ``mod-Env-v0``; ``Pendulum-v1`` stays as it is)."""
+    out = _UNSAFE.sub("-", env).strip(".")
+    return out or "env"
+
+
+def run_name(algo: str, env: str, seed: int) -> str:
+    """The default name of a run directory, ``ALGO_ENV_sSEED`` (``stqe train``, seed groups)."""
+    return f"{algo}_{env_component(env)}_s{seed}"
 
 
 @dataclass(frozen=True)

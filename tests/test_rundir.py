@@ -732,3 +732,84 @@ def test_resume_threads_reach_torch_before_the_trainer_is_built(
         trainer.close()
     finally:
         torch.set_num_threads(before)
+
+
+# ========================================================= one name for a run directory's env
+NAMING_ENV = """
+from gymnasium.envs.registration import register
+
+register(
+    "NamingEnv-v0",
+    entry_point="gymnasium.envs.classic_control.pendulum:PendulumEnv",
+    max_episode_steps=200,
+)
+"""
+
+
+class _Built(StqeError):
+    """Raised by the stand-ins below once they have seen the name they were given."""
+
+
+def _names(env: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> dict[str, str]:
+    """The env part of the name each of the four places gives a run of ``env``: ``stqe train``'s
+    default ``--name``, a seed group's, the API's video prefix and the sweep's ``<env>``."""
+    import gymnasium.wrappers
+
+    import stqe
+    import stqe.trainer
+    from stqe.experiments.spec import from_flags
+    from stqe.multiseed import seed_group
+
+    seen: list[str] = []
+
+    def trainer(cfg: Any, run_dir: Path, **_: Any) -> None:
+        seen.append(Path(run_dir).name)
+        raise _Built("stop")
+
+    def recorder(_env: Any, _dir: str, name_prefix: str, **_: Any) -> None:
+        seen.append(name_prefix)
+        raise _Built("stop")
+
+    out = tmp_path / f"runs-{len(list(tmp_path.iterdir()))}"
+    names: dict[str, str] = {}
+    with monkeypatch.context() as m:
+        m.setattr(stqe.trainer, "Trainer", trainer)
+        assert main(["train", "--algo", "sac", "--env", env, "--out", str(out)]) == 2
+        names["train"] = seen.pop()
+        with pytest.raises(_Built):
+            seed_group("sac", env, [0], lambda name, _: out / name, {})
+        names["seed group"] = seen.pop()
+    model = stqe.SAC(env, buffer_size=1000)
+    with monkeypatch.context() as m:
+        m.setattr(gymnasium.wrappers, "RecordVideo", recorder)
+        with pytest.raises(_Built):
+            model.record_video(out / "video")
+    model.close()
+    names["api video"] = seen.pop() + "_s0"
+    label, env_dir, seed_dir = from_flags(["sac"], [env], "0", out).runs[0].run_dir.split("/")
+    names["sweep"] = f"{label}_{env_dir}_{seed_dir}"
+    return names
+
+
+def test_train_seed_groups_api_and_sweep_name_an_env_alike(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`mod:Env-v0` ids: every place follows the sweep's rule (characters other than letters,
+    digits, `_ . + -` become `-`); registered ids keep today's names."""
+    (tmp_path / "stqe_naming_env.py").write_text(NAMING_ENV)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    mod = _names("stqe_naming_env:NamingEnv-v0", tmp_path, monkeypatch)
+    assert set(mod.values()) == {"sac_stqe_naming_env-NamingEnv-v0_s0"}, mod
+    plain = _names("Pendulum-v1", tmp_path, monkeypatch)
+    assert set(plain.values()) == {"sac_Pendulum-v1_s0"}, plain
+
+
+def test_env_component_keeps_names_without_unsafe_characters() -> None:
+    from stqe.experiments.spec import run_dir_name, sanitize
+    from stqe.rundir import env_component, run_name
+
+    for env in ("Pendulum-v1", "ALE/Pong-v5", "ns/Env-v0", "Hopper-v5", "MountainCarContinuous-v0"):
+        assert env_component(env) == env.replace("/", "-") == sanitize(env)
+    assert env_component("mod:Env-v0") == "mod-Env-v0" and env_component("...") == "env"
+    assert run_name("aqe", "ALE/Pong-v5", 3) == "aqe_ALE-Pong-v5_s3"
+    assert run_dir_name("aqe", "mod:Env-v0", 3) == "aqe/mod-Env-v0/s3"

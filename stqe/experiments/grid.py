@@ -19,6 +19,7 @@ from stqe.envs import spaces_of
 from stqe.errors import StqeError
 from stqe.fsio import directory_path
 from stqe.presets import make_config
+from stqe.rundir import env_component
 
 #: Backends a sweep can run on.
 BACKENDS = ("local", "ray")
@@ -99,16 +100,9 @@ def _seed_text(seeds: list[int]) -> str:
     return ",".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 
-def sanitize(name: str) -> str:
-    """A path component for an env id (``ALE/Pong-v5`` → ``ALE-Pong-v5``, ``mod:Env-v0`` →
-    ``mod-Env-v0``)."""
-    out = re.sub(r"[^A-Za-z0-9_.+-]", "-", name).strip(".")
-    return out or "env"
-
-
 def run_dir_name(label: str, env: str, seed: int) -> str:
     """The layout ``<label>/<env>/s<seed>`` (relative to the sweep's out directory)."""
-    return f"{label}/{sanitize(env)}/s{seed}"
+    return f"{label}/{env_component(env)}/s{seed}"
 
 
 #: The most runs one sweep, or one ``--seeds`` group, may hold (seeds are counted before a range

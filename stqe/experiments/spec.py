@@ -32,10 +32,10 @@ from stqe.experiments.grid import SweepSpec, build
 from stqe.experiments.grid import check_overrides as check_overrides
 from stqe.experiments.grid import parse_seeds as parse_seeds
 from stqe.experiments.grid import run_dir_name as run_dir_name
-from stqe.experiments.grid import sanitize as sanitize
 from stqe.experiments.spec_toml import PHASE_KEYS as PHASE_KEYS
 from stqe.experiments.spec_toml import TOML_KEYS, read_toml, toml_entries, toml_phases, toml_reuse
 from stqe.presets import canonical
+from stqe.rundir import env_component as sanitize  # noqa: F401  (a sweep's name for it)
 
 
 def from_flags(
