@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import warnings
 from collections import defaultdict
@@ -19,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from stqe.csvlog import read_csv_columns
 from stqe.errors import StqeError
 from stqe.fsio import save_figure
 
@@ -28,46 +28,14 @@ def _one_line(exc: BaseException) -> str:
 
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:
-    """Columns of an stqe CSV log as float arrays (empty cells become NaN).
+    """Columns of an stqe CSV log as float arrays, read by the one reader of run logs
+    (:func:`stqe.csvlog.read_csv_columns`; empty cells become NaN).
 
     {} if the file is missing, empty or header-only; StqeError naming the file if it is not a
     CSV log with an ``env_step`` column (binary junk, another file, mangled rows).
     """
-    path = Path(path)
-    if not path.exists():
-        return {}
-    try:
-        with open(path, newline="", encoding="utf-8") as fh:
-            reader = csv.reader(fh)
-            header = next(reader, None)
-            rows = [row for row in reader if row]
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise StqeError(f"'{path}' is not a readable CSV log ({_one_line(exc)})") from None
-    if header is None:
-        return {}
-    if "env_step" not in header:
-        raise StqeError(f"'{path}' is not an stqe CSV log: its header has no env_step column")
-    out: dict[str, list[float]] = {key: [] for key in header}
-    for line, row in enumerate(rows, start=2):
-        if len(row) > len(header):
-            raise StqeError(
-                f"'{path}' is not an stqe CSV log: line {line} has {len(row)} fields, "
-                f"the header {len(header)}"
-            )
-        cells = dict(zip(header, row, strict=False))
-        for key in header:
-            try:
-                out[key].append(float(cells.get(key, "")))
-            except ValueError:
-                if key == "env_step":
-                    raise StqeError(
-                        f"'{path}' is not an stqe CSV log: line {line} has env_step "
-                        f"{cells.get(key)!r}, not a number"
-                    ) from None
-                out[key].append(np.nan)
-    if not rows:
-        return {}
-    return {key: np.asarray(vals) for key, vals in out.items()}
+    cols = read_csv_columns(path, ("env_step",))
+    return cols if cols.get("env_step", np.zeros(0)).size else {}
 
 
 def _read_config(run: Path) -> dict[str, Any] | None:

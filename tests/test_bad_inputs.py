@@ -520,9 +520,14 @@ def test_read_csv_empty_and_missing(tmp_path: Path) -> None:
     assert read_csv(tmp_path / "h.csv") == {}
     assert read_csv(tmp_path / "z.csv") == {}
     assert read_csv(tmp_path / "missing.csv") == {}
-    (tmp_path / "partial.csv").write_text("env_step,a,b\n1,2,3\n2,4\n")  # a row cut short
+    (tmp_path / "partial.csv").write_text("env_step,a,b\n1,2,3\n2,4")  # a row being written
     cols = read_csv(tmp_path / "partial.csv")
-    assert cols["env_step"].tolist() == [1.0, 2.0] and np.isnan(cols["b"][1])
+    assert cols["env_step"].tolist() == [1.0] and cols["b"].tolist() == [3.0]
+    (tmp_path / "short.csv").write_text("env_step,a,b\n1,2,3\n2,4\n")  # a row cut short
+    with pytest.raises(StqeError, match=r"short\.csv' is not an stqe CSV log: line 3 has 2 "):
+        read_csv(tmp_path / "short.csv")
+    (tmp_path / "gaps.csv").write_text("env_step,a,b\n1,,3\n")  # empty cells
+    assert np.isnan(read_csv(tmp_path / "gaps.csv")["a"][0])
 
 
 # ============================================================ trainer / CLI cases of the issue

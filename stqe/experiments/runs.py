@@ -7,8 +7,6 @@ algorithm, environment); the runs of a group are its seeds.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import os
@@ -19,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from stqe.csvlog import read_csv_columns as read_csv_columns
 from stqe.errors import StqeError
 from stqe.experiments import stats
 from stqe.status import read_status
@@ -28,6 +27,8 @@ ALGO_ORDER = ("sac", "redq", "aqe", "stqe", "tqc", "acc-tqc")
 
 EVAL_REQUIRED = ("env_step", "return_mean")
 CALIB_REQUIRED = ("env_step", "knob_after", "drop", "bias_normalized")
+#: What to do about a CSV log the report refuses.
+CSV_FIX = "regenerate it with `stqe train` or leave its run directory out of the report"
 
 
 # ================================================================================ reading runs
@@ -113,54 +114,6 @@ def find_runs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
     return found
 
 
-def read_csv_columns(path: Path, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
-    """Columns of an stqe CSV as float arrays (empty cells: NaN); {} for a missing file.
-
-    A zero-byte file has no rows; a final line cut short without a newline (a write in
-    progress) is ignored; anything else that is not numeric raises :class:`StqeError`.
-    """
-    if not path.exists():
-        return {}
-    fix = "regenerate it with `stqe train` or leave its run directory out of the report"
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise StqeError(f"'{path}' is not a readable CSV file ({exc}); {fix}") from None
-    if not text.strip():
-        return {k: np.zeros(0) for k in required}
-    try:
-        rows = list(csv.reader(io.StringIO(text)))
-    except csv.Error as exc:
-        raise StqeError(f"'{path}' is not a valid CSV file ({exc}); {fix}") from None
-    header = [h.strip() for h in rows[0]]
-    missing = [k for k in required if k not in header]
-    if missing:
-        raise StqeError(f"'{path}' lacks the column(s) {', '.join(missing)}; {fix}")
-    body = rows[1:]
-    if body and len(body[-1]) != len(header) and not text.endswith("\n"):
-        body = body[:-1]  # a row being written right now
-    cols: list[list[float]] = [[] for _ in header]
-    for lineno, row in enumerate(body, start=2):
-        if not row:
-            continue
-        if len(row) != len(header):
-            raise StqeError(
-                f"'{path}' line {lineno} has {len(row)} fields, the header {len(header)}; {fix}"
-            )
-        for j, cell in enumerate(row):
-            cell = cell.strip()
-            try:
-                cols[j].append(float(cell) if cell else math.nan)
-            except ValueError:
-                raise StqeError(
-                    f"'{path}' line {lineno}: {header[j]}={cell!r} is not a number; {fix}"
-                ) from None
-    out = {h: np.asarray(c, dtype=float) for h, c in zip(header, cols, strict=True)}
-    if "env_step" in out and not np.all(np.isfinite(out["env_step"])):
-        raise StqeError(f"'{path}' has rows without an env_step; {fix}")
-    return out
-
-
 #: eval.csv columns a report reads as returns: an inf or NaN there is refused, never averaged
 RETURN_COLUMNS = ("return_mean", "return_std", "return_min", "return_max")
 
@@ -197,11 +150,11 @@ def load_run(path: str | os.PathLike[str]) -> Run:
             f"'{cfg_path}' is not an stqe config (needs 'algo' and 'run.env'); leave "
             f"'{run_dir}' out of the report"
         )
-    ev = read_csv_columns(run_dir / "eval.csv", EVAL_REQUIRED)
+    ev = read_csv_columns(run_dir / "eval.csv", EVAL_REQUIRED, CSV_FIX)
     check_finite_returns(run_dir / "eval.csv", ev)
     order = np.argsort(ev["env_step"], kind="stable")
     ev = {k: v[order] for k, v in ev.items()}
-    calib = read_csv_columns(run_dir / "calibration.csv")
+    calib = read_csv_columns(run_dir / "calibration.csv", hint=CSV_FIX)
     if calib and not all(k in calib for k in CALIB_REQUIRED):
         calib = {}
     steps = int(run_cfg.get("steps") or 0)
