@@ -355,6 +355,7 @@ def seed_group(
     from stqe.config import check_buffer_memory
     from stqe.envs import spaces_of
     from stqe.presets import make_config
+    from stqe.rundir import run_name
     from stqe.runtime import resolve_device
     from stqe.trainer import Trainer
 
@@ -371,7 +372,7 @@ def seed_group(
     trainers: list[Trainer] = []
     try:
         for seed, cfg in zip(seeds, cfgs, strict=True):
-            name = f"{algo}_{cfg.run.env.replace('/', '-')}_s{seed}"
+            name = run_name(algo, cfg.run.env, seed)
             trainers.append(Trainer(cfg, run_dir=run_dir(name, seed), check_length=True))
         return SeedGroupTrainer(trainers)
     except BaseException:

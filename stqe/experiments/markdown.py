@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from stqe.experiments import stats
+from stqe.experiments.calibstages import markdown as calibstages_markdown
 from stqe.experiments.dropsweep import markdown as dropsweep_markdown
 from stqe.experiments.figures import zoom_bottom
 from stqe.experiments.formatting import _ci, _md_table, _num, _verdict_text
@@ -198,6 +199,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
                 ]
             )
         lines += [*_md_table(["algo", "env", "runs", "κ", "b̃", "per seed"], rows), ""]
+    lines += calibstages_markdown(data.get("calibration_stages") or [])
 
     st = data["steps_to_threshold"]
     lines += [
