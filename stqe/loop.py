@@ -40,8 +40,12 @@ class Hooks(Protocol):
 
 
 def single_update(runs: list[Run]) -> list[dict[str, Tensor]]:
-    """Each run's own update (Agent.update): G critic steps, then actor and α."""
-    return [r.agent.update(r.replay) for r in runs]
+    """Each run's own update (Agent.update): G critic steps, then actor and α. (A plain loop,
+    not a comprehension, so profilers see Agent.update called from here.)"""
+    metrics = []
+    for r in runs:
+        metrics.append(r.agent.update(r.replay))
+    return metrics
 
 
 def train(runs: list[Run], end: int, update: Update, hooks: Hooks) -> None:
