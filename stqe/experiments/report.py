@@ -58,6 +58,7 @@ from stqe.experiments.tables import (
     env_thresholds,
     final_table,
     profile_data,
+    run_row,
     stage_table,
     threshold_table,
     unfinished_runs,
@@ -141,21 +142,7 @@ def build_report(
     paired = paired_table(table, pairs)
     data: dict[str, Any] = {
         "protocol": protocol(groups, stage, threshold, command),
-        "runs": [
-            {
-                "path": str(r.path),
-                "algo": r.algo,
-                "env": r.env,
-                "seed": r.seed,
-                "status": r.status,
-                "status_source": r.status_source,
-                "last_eval_step": r.last_eval_step,
-                "reached": r.reached,
-                "steps": r.steps,
-            }
-            for rs in groups.values()
-            for r in rs
-        ],
+        "runs": [run_row(r) for rs in groups.values() for r in rs],
         "table1": {"stage_width": stage, "rule": _binning_rule(stage), "envs": table},
         "paired_differences": paired,
         "final_return": final_table(groups),

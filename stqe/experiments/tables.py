@@ -146,6 +146,22 @@ def calibration_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str
     return rows
 
 
+def run_row(r: Run, with_reason: bool = False) -> dict[str, Any]:
+    """A run as report.json lists it: where it is, its status and how far it got."""
+    row: dict[str, Any] = {
+        "path": str(r.path),
+        "algo": r.algo,
+        "env": r.env,
+        "seed": r.seed,
+        "status": r.status,
+        "status_source": r.status_source,
+    }
+    if with_reason:
+        row["reason"] = r.reason
+    row.update(last_eval_step=r.last_eval_step, reached=r.reached, steps=r.steps)
+    return row
+
+
 def unfinished_runs(runs: Sequence[Run]) -> list[dict[str, Any]]:
     """Runs that are not finished: their status and the last step they reached."""
     out = []
@@ -153,21 +169,7 @@ def unfinished_runs(runs: Sequence[Run]) -> list[dict[str, Any]]:
         if r.finished:
             continue
         last_ret = float(r.eval["return_mean"][-1]) if r.eval["env_step"].size else math.nan
-        out.append(
-            {
-                "path": str(r.path),
-                "algo": r.algo,
-                "env": r.env,
-                "seed": r.seed,
-                "status": r.status,
-                "status_source": r.status_source,
-                "reason": r.reason,
-                "last_eval_step": r.last_eval_step,
-                "reached": r.reached,
-                "steps": r.steps,
-                "last_return_not_final": last_ret,
-            }
-        )
+        out.append({**run_row(r, with_reason=True), "last_return_not_final": last_ret})
     return out
 
 
