@@ -18,11 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stqe.errors import StqeError
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
+from stqe.errors import StqeError, one_line
 
 
 def read_csv_columns(
@@ -41,7 +37,7 @@ def read_csv_columns(
         text = path.read_bytes().decode("utf-8")
         rows = list(csv.reader(io.StringIO(text)))
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise StqeError(f"'{path}' is not a readable CSV log ({_one_line(exc)}){fix}") from None
+        raise StqeError(f"'{path}' is not a readable CSV log ({one_line(exc)}){fix}") from None
     if not text.strip():
         return {k: np.zeros(0) for k in required}
     bad = f"'{path}' is not an stqe CSV log:"

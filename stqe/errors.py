@@ -5,6 +5,11 @@ from __future__ import annotations
 import signal
 
 
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (its type's name if it has none)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 class StqeError(ValueError):
     """Raised for bad user input (config, environment, paths).
 

@@ -20,7 +20,8 @@ from stqe.checkpoint import CHECKPOINT_FILE, save_bytes
 from stqe.errors import RunFailed, RunInterrupted, StqeError
 from stqe.loop import Update, evaluate_now, train
 from stqe.rundir import ERROR_LOG, MODEL_FILE
-from stqe.snapshot import save_model, write_checkpoint_to
+from stqe.segments import append_segment, segment_row
+from stqe.snapshot import save_model, snapshot_step, write_checkpoint_to
 from stqe.status import STATUS_FILE, RunLock, write_status
 
 
@@ -45,8 +46,6 @@ class RunFiles:
         run.logger.open()
         self.set_status("running", "", steps=end)
         if not self.segment_written:
-            from stqe.segments import append_segment, segment_row
-
             threads = torch.get_num_threads()
             device = str(run.envs.device)
             append_segment(
@@ -80,9 +79,9 @@ class RunFiles:
     def write_checkpoint(self) -> int | None:
         """Write the last episode-end snapshot to ``checkpoint.pt``; returns its env step."""
         run = self.run
-        if run.run_dir is None or run.boundary is None:
+        step = snapshot_step(run)
+        if run.run_dir is None or step is None:
             return None
-        step = int(run.boundary["counters"]["env_step"])
         if step == run.checkpoint_step and (run.run_dir / CHECKPOINT_FILE).exists():
             return step
         write_checkpoint_to(run, run.run_dir / CHECKPOINT_FILE)

@@ -124,7 +124,7 @@ def collect(run: Run) -> bool:
 
 
 def take_metrics(run: Run, metrics: dict[str, Tensor]) -> None:
-    """Record one env step's update metrics (the one host sync; a non-finite loss stops)."""
+    """Record one env step's update metrics as floats (a non-finite loss stops the run)."""
     run.meter.grad_steps += run.cfg.optim.utd
     check = float(metrics["critic_loss"] + metrics["actor_loss"])
     if not math.isfinite(check):

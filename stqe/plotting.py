@@ -19,12 +19,8 @@ from typing import Any
 import numpy as np
 
 from stqe.csvlog import read_csv_columns
-from stqe.errors import StqeError
+from stqe.errors import StqeError, one_line
 from stqe.fsio import save_figure
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:
@@ -46,7 +42,7 @@ def _read_config(run: Path) -> dict[str, Any] | None:
     try:
         d = json.loads(cfg.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise StqeError(f"'{cfg}' is not valid JSON ({_one_line(exc)}); fix or remove it") from None
+        raise StqeError(f"'{cfg}' is not valid JSON ({one_line(exc)}); fix or remove it") from None
     if not isinstance(d, dict):
         raise StqeError(
             f"'{cfg}' must hold a JSON object (the run's config), got {type(d).__name__}; "

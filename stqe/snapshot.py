@@ -89,6 +89,11 @@ def _header(run: Run, fmt: str) -> dict[str, Any]:
     }
 
 
+def snapshot_step(run: Run) -> int | None:
+    """The env step of the run's last episode-end snapshot (None: none kept yet)."""
+    return None if run.boundary is None else int(run.boundary["counters"]["env_step"])
+
+
 def write_checkpoint_to(run: Run, path: Path) -> int:
     """Write the last episode-end snapshot as a checkpoint file at ``path``, atomically;
     returns the env step it holds."""

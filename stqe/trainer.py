@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import Tensor
 
 from stqe import loop, snapshot
 from stqe.build import Run, action_bounds, build_run, open_envs
@@ -65,6 +64,22 @@ class Trainer:
     keep_snapshots = _on_run("keep_snapshots", "Whether episode-end snapshots are kept.")
     obs_shape = _on_run("obs_shape", "The observation space's shape.")
 
+    @property
+    def device(self) -> torch.device:
+        return self.run.envs.device
+
+    @property
+    def env_source(self) -> str:
+        return self.run.envs.source
+
+    @property
+    def obs_dim(self) -> int:
+        return self.spaces.obs_dim
+
+    @property
+    def act_dim(self) -> int:
+        return self.spaces.act_dim
+
     def __init__(
         self,
         cfg: Config,
@@ -90,8 +105,8 @@ class Trainer:
                 f"run directory '{run_dir}' already holds a run{state}; continue it with "
                 f"`stqe train --resume {run_dir}` or stqe.load('{run_dir}'), or choose a new one"
             )
-        r, self.device, self.env_source = cfg.run, envs.device, envs.source
-        if self.device.type == "cpu":
+        r = cfg.run
+        if envs.device.type == "cpu":
             configure_cpu(r.threads)
         elif r.threads > 0:
             torch.set_num_threads(r.threads)
@@ -99,7 +114,6 @@ class Trainer:
         r.threads = torch.get_num_threads()
         seed_everything(r.seed)  # before the networks' initial weights are drawn
         self.run: Run = build_run(cfg, envs, run_dir)
-        self.obs_dim, self.act_dim = self.spaces.obs_dim, self.spaces.act_dim
         if self.spaces.discrete:  # the env's own first action (ShiftDiscrete adds it)
             self.action_start = int(getattr(self.env, "start", 0))
         else:  # the environment's own bounds, for predict
@@ -217,10 +231,6 @@ class Trainer:
         )
         self.new_phase = False
 
-    def take_metrics(self, metrics: dict[str, Tensor]) -> None:
-        """Record one env step's update metrics (stqe/loop.py)."""
-        loop.take_metrics(self.run, metrics)
-
     def evaluate_now(self) -> dict[str, Any]:
         """Deterministic evaluation plus the bias probe; one eval.csv row."""
         return loop.evaluate_now(self.run)
@@ -232,8 +242,7 @@ class Trainer:
 
     def snapshot_step(self) -> int | None:
         """The env step of the last episode-end snapshot (None: none kept yet)."""
-        b = self.run.boundary
-        return None if b is None else int(b["counters"]["env_step"])
+        return snapshot.snapshot_step(self.run)
 
     def write_checkpoint_to(self, path: Path) -> int:
         """Write the last episode-end snapshot as a checkpoint file at ``path``, atomically."""

@@ -23,7 +23,7 @@ from typing import Any
 
 from stqe.experiments import stats
 from stqe.experiments.formatting import _ci, _md_table
-from stqe.experiments.runs import Run, _envs
+from stqe.experiments.runs import Run
 
 #: calibration.csv column -> key in the report, and its label in report.md.
 COLUMNS = (
@@ -102,7 +102,7 @@ def markdown(rows: list[dict[str, Any]]) -> list[str]:
         "tail_weight": ".3f",
     }
     by_env = {(r["algo"], r["env"]): r for r in rows}
-    for env in _envs({k: [] for k in by_env}):
+    for env in sorted({e for _, e in by_env}):
         groups = [r for (a, e), r in by_env.items() if e == env]
         keys = [
             (k, label)
