@@ -80,6 +80,18 @@ def test_the_torch_free_stack_does_not_load_torch(module: str) -> None:
         assert "gymnasium" not in loaded
 
 
+def test_the_cli_parser_loads_neither_torch_nor_scipy() -> None:
+    """Every command builds the whole parser (report and sweep included): ``stqe train`` and
+    each run a sweep starts must not pay scipy's import for the report's statistics."""
+    code = (
+        "import sys; from stqe.cli import build_parser; build_parser(); "
+        "print(*sorted(m for m in ('torch', 'scipy') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == []
+
+
 def test_public_names_load_on_first_use() -> None:
     assert sorted(stqe.__all__) == sorted([*stqe._EXPORTS, "__version__"])
     from stqe import SAC, StqeError

@@ -2,8 +2,9 @@
 
 The contract (CPU): ``stqe train`` processes are killed with SIGKILL at a random moment and
 continued with ``stqe train --resume``; train.csv, eval.csv and calibration.csv must equal an
-uninterrupted run's in every column but the wall-clock and speed ones, for SAC, STQE,
-stqe-honest and ACC-TQC (STQE killed twice), and so must the final weights. Also: SIGTERM,
+uninterrupted run's in every column but the wall-clock and speed ones, for SAC (at one fixed
+kill point), STQE, stqe-honest and ACC-TQC (STQE killed twice), and so must the final weights.
+Also: SIGTERM,
 ``--steps`` beyond the configured total, the API's ``load(run_dir)`` + ``learn``,
 TensorBoard's purge on resume, and the replay buffer's save-as-of-the-last-episode-end.
 """
@@ -138,7 +139,8 @@ def references(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {algo: out / algo for algo in EXTRA}
 
 
-@pytest.mark.parametrize("algo", ["sac", "stqe", "stqe-honest", "acc-tqc"])
+# SAC's SIGKILL + resume is test_tensorboard_resumes_at_the_checkpoint_step (same comparison)
+@pytest.mark.parametrize("algo", ["stqe", "stqe-honest", "acc-tqc"])
 def test_sigkill_then_resume_equals_an_uninterrupted_run(algo, references, tmp_path):
     # a different kill point every time the suite runs; STQE_KILL_SEED=N replays a failure
     seed = int(os.environ.get("STQE_KILL_SEED", random.randrange(2**32)))
@@ -253,13 +255,16 @@ def test_a_log_replaced_or_deleted_under_a_running_run_is_put_back(tiny_override
 
 
 def test_tensorboard_resumes_at_the_checkpoint_step(references, tmp_path):
+    """SIGKILL + resume of SAC: the same logs and weights as the uninterrupted run, and
+    TensorBoard's events purged back to the checkpoint step."""
     ea = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
     run = tmp_path / "sac"
     proc = _train(tmp_path, "sac", "sac")
     _wait_rows(proc, run, 10)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    _finish(_resume(run))
+    assert "resuming" in _finish(_resume(run))
+    _assert_same_run(references["sac"], run)
     acc = ea.EventAccumulator(str(run / "tb"))  # reads every events file of the directory
     acc.Reload()
     steps = [e.step for e in acc.Scalars("eval/return_mean")]

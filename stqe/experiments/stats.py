@@ -19,10 +19,19 @@ import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any
 
 import numpy as np
-from scipy import stats as _st
+
+
+def _st() -> ModuleType:
+    """``scipy.stats``, imported on first use: every ``stqe`` command builds the report's
+    parser, and ``stqe train`` should not pay scipy's two-second import for it."""
+    import scipy.stats
+
+    return scipy.stats
+
 
 CONFIDENCE = 0.95
 N_RESAMPLES = 9999
@@ -37,7 +46,7 @@ CI_DESCRIPTION = (
 
 def _rng_kwargs(seed: int) -> dict[str, Any]:
     """scipy >= 1.15 takes ``rng``; older versions ``random_state`` (both accept a Generator)."""
-    key = "rng" if "rng" in inspect.signature(_st.bootstrap).parameters else "random_state"
+    key = "rng" if "rng" in inspect.signature(_st().bootstrap).parameters else "random_state"
     return {key: np.random.default_rng(seed)}
 
 
@@ -59,7 +68,7 @@ def bootstrap_ci(
         return math.nan, math.nan
     if np.all(x == x[0]):  # degenerate: every resample has the same mean
         return float(x[0]), float(x[0])
-    res = _st.bootstrap(
+    res = _st().bootstrap(
         (x,),
         np.mean,
         confidence_level=confidence,
@@ -73,7 +82,7 @@ def bootstrap_ci(
 def iqm(values: Any) -> float:
     """Interquartile mean: ``scipy.stats.trim_mean(x, 0.25)`` (NaNs dropped; nan if empty)."""
     x = _finite(values)
-    return float(_st.trim_mean(x, IQM_CUT)) if x.size else math.nan
+    return float(_st().trim_mean(x, IQM_CUT)) if x.size else math.nan
 
 
 @dataclass
@@ -115,7 +124,7 @@ def sign_test_p(diffs: Sequence[float]) -> float:
     x = x[x != 0]
     if x.size == 0:
         return math.nan
-    return float(_st.binomtest(int((x > 0).sum()), int(x.size), 0.5).pvalue)
+    return float(_st().binomtest(int((x > 0).sum()), int(x.size), 0.5).pvalue)
 
 
 def t_test_p(diffs: Sequence[float]) -> float:
@@ -128,7 +137,7 @@ def t_test_p(diffs: Sequence[float]) -> float:
         return 0.0 if x[0] != 0 else 1.0
     with warnings.catch_warnings():  # nearly identical values: scipy warns, the p is still right
         warnings.simplefilter("ignore", RuntimeWarning)
-        return float(_st.ttest_1samp(x, 0.0).pvalue)
+        return float(_st().ttest_1samp(x, 0.0).pvalue)
 
 
 # ------------------------------------------------------------------------------ stage binning
@@ -249,7 +258,7 @@ def performance_profile_ci(
     def stat(*xs: np.ndarray, axis: int = -1) -> np.ndarray:
         return _profile(xs, t, axis=axis)
 
-    res = _st.bootstrap(
+    res = _st().bootstrap(
         tuple(samples),
         stat,
         n_resamples=n_resamples,
@@ -279,7 +288,7 @@ def stratified_bootstrap_ci(
     def mean_of_means(*a: np.ndarray, axis: int = -1) -> np.ndarray:
         return np.mean([np.mean(s, axis=axis) for s in a], axis=0)
 
-    res = _st.bootstrap(
+    res = _st().bootstrap(
         xs,
         statistic or mean_of_means,
         n_resamples=n_resamples,
@@ -299,7 +308,7 @@ def stratified_bootstrap_ci(
 def pooled_iqm(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
     """IQM over every run of every stratum pooled (rliable ``aggregate_iqm`` on the (runs ×
     tasks) score matrix: 25 % trimmed from each end of all scores together)."""
-    return np.asarray(_st.trim_mean(np.concatenate(samples, axis=axis), IQM_CUT, axis=axis))
+    return np.asarray(_st().trim_mean(np.concatenate(samples, axis=axis), IQM_CUT, axis=axis))
 
 
 def probability_of_improvement(*pairs: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -335,7 +344,7 @@ def stratified_interval(
         return point, math.nan, math.nan
     if all(np.all(x == xs[0][0]) for x in xs):
         return point, point, point
-    res = _st.bootstrap(
+    res = _st().bootstrap(
         xs,
         statistic,
         n_resamples=n_resamples,
