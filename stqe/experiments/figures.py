@@ -287,26 +287,24 @@ def fig_calibration(runs: Sequence[Run], cmap: dict[str, str], path: Path) -> Pa
             draw = ax.step if col == "drop" else ax.plot
             kw: dict[str, Any] = {"where": "post"} if col == "drop" else {}
             for r in rs:
-                draw(r.calib["env_step"], r.calib[col], color=colour, lw=0.7, alpha=0.45, **kw)
+                draw(
+                    r.calib["env_step"], r.calib[col], color=colour, ls=ls, lw=0.7, alpha=0.45, **kw
+                )
             grid, mean = _mean_over_reached([(r.calib["env_step"], r.calib[col]) for r in rs])
             if grid.size:
-                draw(
-                    grid,
-                    mean,
-                    color=colour,
-                    ls=ls,
-                    lw=2.2,
-                    label=f"{_group_legend_label(label, rs)}: mean over the seeds that reached "
-                    "each step (thin: each seed)",
-                    **kw,
-                )
+                label_g = _group_legend_label(label, rs)
+                draw(grid, mean, color=colour, ls=ls, lw=2.2, label=label_g, **kw)
     for ax, (_, ylabel) in zip(axes, panels, strict=True):
         ax.set_ylabel(ylabel, fontsize=9)
         ax.grid(alpha=0.3)
     axes[2].axhline(0.0, color="k", lw=0.6)
-    axes[0].set_title("Calibrator: κ, K and normalised bias b̃ (bias sign: b = Q̄ − R̄)", fontsize=10)
+    axes[0].set_title(
+        "Calibrator: κ, K and normalised bias b̃ (bias sign: b = Q̄ − R̄)\n"
+        "bold: mean over the seeds that reached each step; thin: each seed",
+        fontsize=10,
+    )
     axes[2].set_xlabel("environment steps")
-    _legend_below(axes[2], len(groups), offset=-0.3)
+    _legend_below(axes[2], min(len(groups), 2), offset=-0.3)
     return save_png(fig, path)
 
 
