@@ -151,7 +151,8 @@ def check_keys(p: Path, data: dict[str, Any]) -> None:
 
 
 def _name(typ: type | tuple[type, ...]) -> str:
-    return {dict: "dict", int: "integer"}.get(typ, str(typ))  # type: ignore[call-overload]
+    names: dict[type | tuple[type, ...], str] = {dict: "dict", int: "integer"}
+    return names.get(typ, str(typ))
 
 
 def damaged(p: Path, exc: BaseException) -> StqeError:

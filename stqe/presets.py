@@ -101,7 +101,7 @@ def _env_tables(algo: str) -> dict[str, dict[str, Any]]:
     else:  # pragma: no cover
         import tomli as tomllib
     try:
-        text = resources.files("stqe").joinpath("hyperparams", f"{algo}.toml").read_text()
+        text = (resources.files("stqe") / "hyperparams" / f"{algo}.toml").read_text()
     except FileNotFoundError:  # a preset without a table file: no per-env values
         return {}
     return tomllib.loads(text)

@@ -190,7 +190,8 @@ def gather(
     config.json's); ``requested``: a config that must match config.json (a sweep's)."""
     path = Path(run_dir)
     name = name or f"'{path}'"
-    cfg, problem, conflicts = None, "", ()
+    cfg, problem = None, ""
+    conflicts: tuple[str, ...] = ()
     st: dict[str, Any] | None = None
     env_step, status = 0, None
     try:

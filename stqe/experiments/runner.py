@@ -111,9 +111,9 @@ def run_one(
         if trainer is not None:
             res["env_step"] = trainer.env_step
         try:  # interrupted while wrapping up a run that had finished
-            st = read_status(path)
-            if st is not None and st.get("status") == "finished":
-                res.update(status="finished", env_step=int(st.get("env_step", 0)), reason="")
+            done = read_status(path)
+            if done is not None and done.get("status") == "finished":
+                res.update(status="finished", env_step=int(done.get("env_step", 0)), reason="")
         except StqeError:
             pass
     except Exception as exc:
