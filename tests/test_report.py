@@ -403,6 +403,7 @@ def test_paired_differences_by_stage(sweep: Path, tmp_path: Path) -> None:
     assert by["20–30k"]["verdict"] == "stqe better"
     text = md.read_text()
     assert "## Paired differences by stage (same seeds)" in text
+    assert "with the most pairs here, 3, it cannot go below 0.25" in text  # 2 · 0.5**3
     assert by["20–30k"]["sign_test_p"] == pytest.approx(0.25)  # 3 of 3: 2 · 0.5**3
     assert by["20–30k"]["t_test_p"] == 0.0  # three identical non-zero differences
     assert "| 20–30k | +1.0 [+1.0, +1.0] | 3 | 3/3 | 0.25 | <0.001 | stqe better |" in text

@@ -114,6 +114,12 @@ def markdown(table: list[dict[str, Any]], ci_text: str) -> list[str]:
     """The report.md section (empty when no pair was asked for)."""
     if not table:
         return []
+    most = max((len(r["seeds"]) for p in table for r in p.get("stages", [])), default=0)
+    floor = (
+        f"with the most pairs here, {most}, it cannot go below {min(1.0, 2 * 0.5**most):.3g}"
+        if most
+        else "it needs at least one pair"
+    )
     lines = [
         "## Paired differences by stage (same seeds)",
         "",
@@ -121,7 +127,7 @@ def markdown(table: list[dict[str, Any]], ci_text: str) -> list[str]:
         "with the same seed share their initial states, warm-up actions and evaluation start "
         "states, so the per-seed difference removes the spread between seeds. Mean difference "
         f"[95 % CI] ({ci_text}); > 0: A is ahead. p: two-sided exact sign test "
-        "(scipy.stats.binomtest; it cannot go below 0.0625 with 5 pairs) and paired t-test "
+        f"(scipy.stats.binomtest; {floor}) and paired t-test "
         "(scipy.stats.ttest_1samp) of no difference. A verdict needs at least "
         f"{stats.MIN_SEEDS_FOR_BEST} paired seeds, the interval to exclude 0 and the t-test "
         f"p < {ALPHA:g} (the percentile bootstrap alone is too narrow with few seeds); it says "
