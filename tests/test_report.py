@@ -480,6 +480,51 @@ def test_wall_time_sums_the_processes_that_ran_a_run(tmp_path: Path) -> None:
     assert math.isnan(report.load_run(make_run(tmp_path / "q", "sac", 1, 2000, sac_return)).wall_s)
 
 
+def test_until_reads_every_run_up_to_one_step(sweep: Path, tmp_path: Path) -> None:
+    """``--until 12000``: the 30 000-step runs and stqe seed 3 (interrupted at 15 000) count as
+    finished at 12 000, with that evaluation as their final return; seed 4 (at 9000) stays
+    unfinished; calibrations and train.csv rows after 12 000 are left out."""
+    run = sweep / "sac" / "sac_Pendulum-v1_s0"
+    with open(run / "train.csv", "w", newline="") as fh:
+        fh.write("env_step,grad_step,env_steps_per_s,wall_time\n")
+        for step in range(6000, 30_001, 6000):  # 10 steps/s to 12 000, 1 step/s after it
+            fh.write(f"{step},{step - 5000},{10.0 if step <= 12_000 else 1.0},{step / 10}\n")
+    try:
+        cut = report.cut_at(report.load_run(run), 12_000)
+        assert (cut.status, cut.reached, cut.steps, cut.last_eval_step) == (
+            "finished", 12_000, 12_000, 12_000,
+        )  # fmt: skip
+        assert cut.config["run"]["steps"] == 12_000 and "--until" in cut.reason
+        assert (cut.wall_s, cut.steps_per_s) == (1200.0, 10.0)
+        out = tmp_path / "until"
+        args = argparse.ArgumentParser(prog="stqe")
+        report.add_parser(args.add_subparsers(dest="command", required=True))
+        ns = args.parse_args(["report", str(sweep), "--out", str(out), "--until", "12000"])
+        assert ns.func(ns) == 0
+    finally:
+        (run / "train.csv").unlink()
+    data = json.loads((out / "report.json").read_text())
+    final = {r["algo"]: r for r in data["final_return"]}
+    # sac seed s at 12 000: −1000 + 120 + 10s; stqe seeds 0–3: −500 + 120 + 10s
+    assert final["sac"]["mean"] == pytest.approx(-870.0) and final["sac"]["n"] == 3
+    assert final["stqe"]["n"] == 4 and final["stqe"]["n_unfinished"] == 1
+    assert final["stqe"]["mean"] == pytest.approx(np.mean([-380 + 10 * s for s in range(4)]))
+    per_seed = [np.mean([sac_return(t, s) for t in range(2000, 12_001, 2000)]) for s in range(3)]
+    assert final["sac"]["mean_over_evals"]["mean"] == pytest.approx(np.mean(per_seed))
+    assert [u["seed"] for u in data["unfinished"]] == [4]
+    cal = {r["algo"]: r for r in data["calibration"]}["stqe"]  # last row ≤ 12 000: κ 5.6 + .05s
+    assert [s["env_step"] for s in cal["seeds"]] == [12_000] * 4
+    assert [s["kappa"] for s in cal["seeds"]] == pytest.approx([5.6, 5.65, 5.7, 5.75])
+    stages = [r["label"] for r in data["table1"]["envs"]["Pendulum-v1"]["stages"]]
+    assert stages == [stats.stage_label(0, 10_000)]  # 10–20k is covered to 12 000 only
+    md = (out / "report.md").read_text()
+    assert "- Read up to env step 12,000 (--until)" in md and "--until 12000" in md
+    with pytest.raises(StqeError, match="--until must be a positive"):
+        report.build_report([sweep], until=0)
+    short = report.load_run(make_run(tmp_path / "s", "sac", 0, 10_000, sac_return, steps=10_000))
+    assert report.cut_at(short, 12_000) is short  # configured for fewer steps: as it is
+
+
 def test_files_protocol_and_json(built: tuple[Path, dict[str, Any]]) -> None:
     md, data = built
     out = md.parent

@@ -66,6 +66,14 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         "- Versions: " + ", ".join(f"{k} {v}" for k, v in p["versions"].items()),
         f"- Command: `{p['command']}`",
         "- Bias sign: b = Q̄ − R̄; b > 0 is overestimation",
+    ]
+    if p.get("until") is not None:
+        lines.append(
+            f"- Read up to env step {p['until']:,} (--until): later evaluations, calibrations and "
+            "train.csv rows are left out, and a longer run that got there counts as finished "
+            "there (its final return is its last evaluation at or before that step)"
+        )
+    lines += [
         "",
         "## Table 1: evaluation return by stage",
         "",

@@ -50,7 +50,15 @@ from stqe.experiments.markdown import _markdown
 from stqe.experiments.pairs import paired_table, parse_pairs
 from stqe.experiments.provenance import git_commit, package_version
 from stqe.experiments.published import published_table1
-from stqe.experiments.runs import Run, _algo_key, _envs, find_runs, group_runs, load_run
+from stqe.experiments.runs import (
+    Run,
+    _algo_key,
+    _envs,
+    cut_at,
+    find_runs,
+    group_runs,
+    load_run,
+)
 from stqe.experiments.tables import (
     DEFAULT_THRESHOLD,
     Thresholds,
@@ -95,7 +103,11 @@ def _binning_rule(width: int) -> str:
 
 
 def protocol(
-    groups: dict[tuple[str, str], list[Run]], width: int, threshold: Thresholds, command: str
+    groups: dict[tuple[str, str], list[Run]],
+    width: int,
+    threshold: Thresholds,
+    command: str,
+    until: int | None = None,
 ) -> dict[str, Any]:
     """What the report's numbers rest on."""
     episodes = sorted({str(r.eval_episodes) for rs in groups.values() for r in rs})
@@ -116,6 +128,7 @@ def protocol(
             d: package_version(d) for d in ("stqe", "torch", "numpy", "scipy", "matplotlib")
         },
         "command": command,
+        "until": until,
     }
 
 
@@ -126,22 +139,28 @@ def build_report(
     stage: int = 10_000,
     command: str | None = None,
     pairs: Sequence[tuple[str, str]] = (),
+    until: int | None = None,
 ) -> tuple[list[Run], dict[str, Any]]:
     """Read the runs and compute every table (no files written); ``pairs``: (A, B) groups for
-    the paired-differences table (``--pair A:B``, stqe/experiments/pairs.py)."""
+    the paired-differences table (``--pair A:B``, stqe/experiments/pairs.py); ``until``: read
+    every run up to that env step only (``--until``, runs.cut_at)."""
     if stage <= 0:
         raise StqeError(f"--stage must be a positive number of env steps, got {stage}")
+    if until is not None and until <= 0:
+        raise StqeError(f"--until must be a positive number of env steps, got {until}")
     runs = [load_run(p) for p in find_runs(paths)]
+    if until is not None:
+        runs = [cut_at(r, until) for r in runs]
     groups = group_runs(runs)
     if command is None:
         command = (
             f"write_report({[str(p) for p in paths]!r}, out=..., threshold={threshold!r}, "
-            f"stage={stage!r}, pairs={list(pairs)!r}) (Python)"
+            f"stage={stage!r}, pairs={list(pairs)!r}, until={until!r}) (Python)"
         )
     table = stage_table(groups, stage)
     paired = paired_table(table, pairs)
     data: dict[str, Any] = {
-        "protocol": protocol(groups, stage, threshold, command),
+        "protocol": protocol(groups, stage, threshold, command, until),
         "runs": [run_row(r) for rs in groups.values() for r in rs],
         "table1": {"stage_width": stage, "rule": _binning_rule(stage), "envs": table},
         "paired_differences": paired,
@@ -183,6 +202,7 @@ def write_report(
     stage: int = 10_000,
     command: str | None = None,
     pairs: Sequence[tuple[str, str]] = (),
+    until: int | None = None,
 ) -> Path:
     """Write report.md, report.json and the figures into ``out``; returns report.md's path."""
     out_dir = Path(out)
@@ -191,7 +211,9 @@ def write_report(
             f"--out '{out_dir}' is an existing file; pass a directory (created if missing)"
         )
     check_out_outside_runs(out_dir)
-    runs, data = build_report(paths, threshold=threshold, stage=stage, command=command, pairs=pairs)
+    runs, data = build_report(
+        paths, threshold=threshold, stage=stage, command=command, pairs=pairs, until=until
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     groups = group_runs(runs)
     cmap = colour_map(a for a, _ in groups)
@@ -255,6 +277,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="also tabulate A − B by stage over the seeds both groups share, with a 95 %% CI "
         "(repeatable; e.g. --pair stqe:aqe)",
     )
+    p.add_argument(
+        "--until",
+        type=int,
+        metavar="STEP",
+        help="read every run up to env step STEP only: a longer run that got there counts as "
+        "finished at STEP, so runs of different lengths compare over their first STEP steps",
+    )
     p.set_defaults(func=run_cli)
 
 
@@ -291,6 +320,7 @@ def run_cli(args: argparse.Namespace) -> int:
     pairs = parse_pairs(args.pair)
     given = [x for v in (args.threshold or []) for x in ("--threshold", v)]
     given += [x for a, b in pairs for x in ("--pair", f"{a}:{b}")]
+    given += ["--until", str(args.until)] if args.until is not None else []
     command = shlex.join(
         [
             "stqe",
@@ -303,6 +333,8 @@ def run_cli(args: argparse.Namespace) -> int:
             str(args.stage),
         ]
     )
-    md = write_report(args.paths, args.out, thresholds, args.stage, command=command, pairs=pairs)
+    md = write_report(
+        args.paths, args.out, thresholds, args.stage, command=command, pairs=pairs, until=args.until
+    )
     print(md)
     return 0

@@ -7,6 +7,7 @@ algorithm, environment); the runs of a group are its seeds.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -193,6 +194,27 @@ def load_run(path: str | os.PathLike[str]) -> Run:
     )
 
 
+def cut_at(run: Run, until: int) -> Run:
+    """The run as it stood at env step ``until`` (``stqe report --until``, docs/report.md), so
+    runs of different lengths compare over their common first ``until`` steps.
+
+    Evaluations, calibrations and train.csv rows after ``until`` are left out. A run configured
+    for more steps that got to ``until`` counts as finished there (its config then reads
+    ``run.steps = until``, so config families still match); one that did not keeps its status.
+    A run configured for at most ``until`` steps is returned as it is."""
+    if run.steps and run.steps <= until:
+        return run
+    ev = {k: v[run.eval["env_step"] <= until] for k, v in run.eval.items()}
+    calib = {k: v[run.calib["env_step"] <= until] for k, v in run.calib.items()}
+    wall_s, steps_per_s = run_timing(run.path / "train.csv", until)
+    config = {**run.config, "run": {**run.config.get("run", {}), "steps": until}}
+    cut = dict(eval=ev, calib=calib, wall_s=wall_s, steps_per_s=steps_per_s, config=config)
+    if run.reached >= until:
+        reason = f"read up to env step {until:,} of its {run.steps:,} (--until)"
+        cut.update(status="finished", reason=reason, reached=until)
+    return dataclasses.replace(run, steps=until, **cut)
+
+
 def segment_seconds(wall: np.ndarray) -> float:
     """Total seconds of a ``wall_time`` column that restarts from 0 in each process that ran
     the run (a resume starts a new segment): the sum of each segment's last value. Steps that
@@ -214,13 +236,16 @@ def median_rate(grad_step: np.ndarray, rate: np.ndarray) -> float:
     return float(np.median(vals)) if vals.size else math.nan
 
 
-def run_timing(train_csv: Path) -> tuple[float, float]:
-    """(compute seconds, median env steps/s after the warm-up) of a run from its train.csv;
-    NaN for what it lacks."""
+def run_timing(train_csv: Path, until: int | None = None) -> tuple[float, float]:
+    """(compute seconds, median env steps/s after the warm-up) of a run from its train.csv,
+    over its rows up to env step ``until`` when given; NaN for what it lacks."""
     try:
         cols = read_csv_columns(train_csv)
     except StqeError:
         return math.nan, math.nan
+    if until is not None and "env_step" in cols:
+        keep = cols["env_step"] <= until
+        cols = {k: v[keep] for k, v in cols.items()}
     seconds = segment_seconds(cols["wall_time"]) if "wall_time" in cols else math.nan
     if "grad_step" in cols and "env_steps_per_s" in cols:
         return seconds, median_rate(cols["grad_step"], cols["env_steps_per_s"])
