@@ -208,11 +208,22 @@ def cut_at(run: Run, until: int) -> Run:
     calib = {k: v[run.calib["env_step"] <= until] for k, v in run.calib.items()}
     wall_s, steps_per_s = run_timing(run.path / "train.csv", until)
     config = {**run.config, "run": {**run.config.get("run", {}), "steps": until}}
-    cut = dict(eval=ev, calib=calib, wall_s=wall_s, steps_per_s=steps_per_s, config=config)
+    status, reason, reached = run.status, run.reason, run.reached
     if run.reached >= until:
+        status, reached = "finished", until
         reason = f"read up to env step {until:,} of its {run.steps:,} (--until)"
-        cut.update(status="finished", reason=reason, reached=until)
-    return dataclasses.replace(run, steps=until, **cut)
+    return dataclasses.replace(
+        run,
+        steps=until,
+        eval=ev,
+        calib=calib,
+        wall_s=wall_s,
+        steps_per_s=steps_per_s,
+        config=config,
+        status=status,
+        reason=reason,
+        reached=reached,
+    )
 
 
 def segment_seconds(wall: np.ndarray) -> float:
