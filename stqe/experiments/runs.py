@@ -194,6 +194,14 @@ def load_run(path: str | os.PathLike[str]) -> Run:
     )
 
 
+def _up_to(cols: dict[str, np.ndarray], until: int) -> dict[str, np.ndarray]:
+    """A CSV log's columns, its rows up to env step ``until`` only (as it is without env_step)."""
+    if "env_step" not in cols:
+        return cols
+    keep = cols["env_step"] <= until
+    return {k: v[keep] for k, v in cols.items()}
+
+
 def cut_at(run: Run, until: int) -> Run:
     """The run as it stood at env step ``until`` (``stqe report --until``, docs/report.md), so
     runs of different lengths compare over their common first ``until`` steps.
@@ -204,8 +212,7 @@ def cut_at(run: Run, until: int) -> Run:
     A run configured for at most ``until`` steps is returned as it is."""
     if run.steps and run.steps <= until:
         return run
-    ev = {k: v[run.eval["env_step"] <= until] for k, v in run.eval.items()}
-    calib = {k: v[run.calib["env_step"] <= until] for k, v in run.calib.items()}
+    ev, calib = _up_to(run.eval, until), _up_to(run.calib, until)
     wall_s, steps_per_s = run_timing(run.path / "train.csv", until)
     config = {**run.config, "run": {**run.config.get("run", {}), "steps": until}}
     status, reason, reached = run.status, run.reason, run.reached
@@ -254,9 +261,8 @@ def run_timing(train_csv: Path, until: int | None = None) -> tuple[float, float]
         cols = read_csv_columns(train_csv)
     except StqeError:
         return math.nan, math.nan
-    if until is not None and "env_step" in cols:
-        keep = cols["env_step"] <= until
-        cols = {k: v[keep] for k, v in cols.items()}
+    if until is not None:
+        cols = _up_to(cols, until)
     seconds = segment_seconds(cols["wall_time"]) if "wall_time" in cols else math.nan
     if "grad_step" in cols and "env_steps_per_s" in cols:
         return seconds, median_rate(cols["grad_step"], cols["env_steps_per_s"])
