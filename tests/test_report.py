@@ -314,6 +314,29 @@ def test_fig11_mean_covers_the_steps_the_seeds_reached() -> None:
     np.testing.assert_allclose(mean, [1.0, 5.5, 6.0, 11.0, 3.0, 4.0])
 
 
+def test_fig11_and_fig12_hold_each_seeds_drop_to_the_step_its_run_reached() -> None:
+    """κ stays in force after a run's last calibration: two finished seeds that last calibrated
+    at 40 and 45 of a 50-step run both count at 45 and 50. Before, the mean's last point was
+    the one seed that calibrated last (Fig. 12's κ fell from 1.2 to 0.3 at 50 000 on Hopper)."""
+    from stqe.experiments.figures import _mean_over_reached, _range_band, held_to
+
+    a = held_to(np.array([10.0, 40.0]), np.array([4.0, 2.0]), 50)
+    b = held_to(np.array([20.0, 45.0]), np.array([6.0, 0.0]), 50)
+    np.testing.assert_array_equal(a[0], [10, 40, 50])
+    np.testing.assert_array_equal(a[1], [4, 2, 2])
+    grid, mean = _mean_over_reached([a, b])
+    np.testing.assert_array_equal(grid, [10, 20, 40, 45, 50])
+    np.testing.assert_allclose(mean, [4.0, 5.0, 4.0, 1.0, 1.0])  # 50: (2 + 0) / 2, not 0
+    _, _, lo, hi = _range_band([a, b])
+    np.testing.assert_allclose(lo, [4.0, 4.0, 2.0, 0.0, 0.0])
+    np.testing.assert_allclose(hi, [4.0, 6.0, 6.0, 2.0, 2.0])
+    # a run that reached no further than its last calibration is left as it is
+    x, y = held_to(np.array([10.0, 40.0]), np.array([4.0, 2.0]), 40)
+    np.testing.assert_array_equal(x, [10, 40])
+    np.testing.assert_array_equal(y, [4, 2])
+    assert held_to(np.zeros(0), np.zeros(0), 50)[0].size == 0
+
+
 def test_steps_per_s_is_the_median_after_the_warm_up(tmp_path: Path) -> None:
     """The final-return table's steps/s: per run, the median env_steps_per_s of the logging
     windows wholly after the warm-up (this row's and the previous row's grad_step > 0)."""

@@ -239,6 +239,21 @@ def _step_values(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
     return np.where(inside, y[np.clip(idx, 0, None)], np.nan)
 
 
+def held_to(x: np.ndarray, y: np.ndarray, reached: float) -> tuple[np.ndarray, np.ndarray]:
+    """A calibration column as a step function that holds its last value up to ``reached``, the
+    env step its run reached: κ and K stay in force between calibrations and after the last one,
+    so a seed whose last calibration was at 49 200 of a 50 000-step run still counts at 50 000
+    (without it the mean's last points are those of whichever seed calibrated last)."""
+    if x.size and reached > x[-1]:
+        return np.append(x, float(reached)), np.append(y, y[-1])
+    return x, y
+
+
+def _calib_series(rs: Sequence[Run], col: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each run's calibration column ``col``, held to the step the run reached (``held_to``)."""
+    return [held_to(r.calib["env_step"], r.calib[col], r.reached) for r in rs]
+
+
 def _on_grid(x_y: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """(grid, values): every step any series has, and each series' step value there (NaN
     where the series has not started or has stopped), shape (series, grid)."""
@@ -290,7 +305,7 @@ def fig_calibration(runs: Sequence[Run], cmap: dict[str, str], path: Path) -> Pa
                 draw(
                     r.calib["env_step"], r.calib[col], color=colour, ls=ls, lw=0.7, alpha=0.45, **kw
                 )
-            grid, mean = _mean_over_reached([(r.calib["env_step"], r.calib[col]) for r in rs])
+            grid, mean = _mean_over_reached(_calib_series(rs, col))
             if grid.size:
                 label_g = _group_legend_label(label, rs)
                 draw(grid, mean, color=colour, ls=ls, lw=2.2, label=label_g, **kw)
@@ -408,7 +423,7 @@ def fig_drop_by_env(
     for (label, env), rs in chosen.items():
         ls = LINESTYLES[list(labels).index(label) % len(LINESTYLES)]
         for ax, col in zip(axes, ("knob_after", "drop"), strict=True):
-            grid, mean, lo, hi = _range_band([(r.calib["env_step"], r.calib[col]) for r in rs])
+            grid, mean, lo, hi = _range_band(_calib_series(rs, col))
             step = "post" if col == "drop" else None
             ax.plot(
                 grid,
