@@ -337,6 +337,17 @@ def test_fig11_and_fig12_hold_each_seeds_drop_to_the_step_its_run_reached() -> N
     assert held_to(np.zeros(0), np.zeros(0), 50)[0].size == 0
 
 
+def test_bias_probe_panel_goes_symlog_only_past_three() -> None:
+    """A collapsed policy's probe reads 30 (Hopper-v5 aqe-k0 at 15k) and would flatten every
+    other curve; within ±3 the axis stays linear. NaN (no probe, no interval) is ignored."""
+    from stqe.experiments.figures import needs_symlog
+
+    assert not needs_symlog([np.array([0.5, -0.9, np.nan]), np.array([2.9])])
+    assert needs_symlog([np.array([0.2, 0.1]), np.array([np.nan, 32.8])])
+    assert needs_symlog([np.array([-4.0])])  # underestimation counts too
+    assert not needs_symlog([])
+
+
 def test_steps_per_s_is_the_median_after_the_warm_up(tmp_path: Path) -> None:
     """The final-return table's steps/s: per run, the median env_steps_per_s of the logging
     windows wholly after the warm-up (this row's and the previous row's grad_step > 0)."""

@@ -323,26 +323,44 @@ def fig_calibration(runs: Sequence[Run], cmap: dict[str, str], path: Path) -> Pa
     return save_png(fig, path)
 
 
+SYMLOG_ABOVE = 3.0  # bias probe: a panel whose |values| pass this goes symlog (linear in ±1)
+
+
+def needs_symlog(values: Iterable[np.ndarray], above: float = SYMLOG_ABOVE) -> bool:
+    """Whether a bias-probe panel needs a symlog y-axis: some finite |value| above ``above``.
+    The normalised bias of a useful critic stays within about ±1; one collapsed policy (short
+    rollouts, R̄ near 0, a critic still near its old values) reads 30 and, on a linear axis,
+    flattens every other curve to a line at 0."""
+    return any(bool(np.any(np.abs(v[np.isfinite(v)]) > above)) for v in values)
+
+
 def fig_bias_probe(
     groups: dict[tuple[str, str], list[Run]], cmap: dict[str, str], path: Path
 ) -> Path:
-    """Critic-bias probe (eval.csv bias_mean) per algorithm, mean over seeds with 95 % CI."""
+    """Critic-bias probe (eval.csv bias_mean) per algorithm, mean over seeds with 95 % CI; a
+    panel with values beyond ±``SYMLOG_ABOVE`` on a symlog axis (linear within ±1)."""
     envs = _envs(groups)
     fig = _figure(figsize=(6.5 * len(envs), 4.8))
     axes = fig.subplots(1, len(envs), squeeze=False)[0]
     for ax, env in zip(axes, envs, strict=True):
         members = [(a, rs) for (a, e), rs in groups.items() if e == env]
+        drawn: list[np.ndarray] = []
         for algo, runs in members:
             c = curve(runs, "bias_mean")
             if not c["steps"].size or not np.isfinite(c["mean"]).any():
                 continue
             _plot_band(ax, c, cmap[algo], _group_legend_label(algo, runs))
+            drawn += [c["mean"], c["lo"], c["hi"]]
         ax.axhline(0.0, color="k", lw=0.6)
+        ylabel = "(Q̄ − R̄) / max(|R̄|, 10)\n> 0: overestimation"
+        if needs_symlog(drawn):
+            from matplotlib.ticker import FuncFormatter
+
+            ax.set_yscale("symlog", linthresh=1.0)
+            ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))  # 10, not 10¹
+            ylabel += "; symlog, linear in ±1"
         _label_axes(
-            ax,
-            f"{env}: critic bias probe (stochastic rollouts), 95 % CI",
-            "(Q̄ − R̄) / max(|R̄|, 10)\n> 0: overestimation",
-            len(members),
+            ax, f"{env}: critic bias probe (stochastic rollouts), 95 % CI", ylabel, len(members)
         )
     return save_png(fig, path)
 
