@@ -337,6 +337,15 @@ def test_fig11_and_fig12_hold_each_seeds_drop_to_the_step_its_run_reached() -> N
     assert held_to(np.zeros(0), np.zeros(0), 50)[0].size == 0
 
 
+def test_fig9_title_says_whether_the_zoom_cuts_a_curve() -> None:
+    from stqe.experiments.figures import zoom_title
+
+    assert zoom_title("Pendulum-v1", -300, [-1200.0, -150.0]) == (
+        "Pendulum-v1: y from -300 (early returns below the axis)"
+    )
+    assert zoom_title("Hopper-v5", -40, [12.5, 56.0]) == "Hopper-v5: y from -40 (no mean curve cut)"
+
+
 def test_bias_probe_panel_goes_symlog_only_past_three() -> None:
     """A collapsed policy's probe reads 30 (Hopper-v5 aqe-k0 at 15k) and would flatten every
     other curve; within ±3 the axis stays linear. NaN (no probe, no interval) is ignored."""

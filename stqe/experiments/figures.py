@@ -143,6 +143,13 @@ def _nice_floor(x: float) -> float:
     return float(math.floor(x / step) * step)
 
 
+def zoom_title(env: str, low: float, lows: Sequence[float]) -> str:
+    """Fig. 9's panel title: its lower y limit, and whether any mean curve dips below it (on
+    Hopper-v5 the data rule starts the axis under every curve: nothing is cut)."""
+    cut = "early returns below the axis" if min(lows, default=low) < low else "no mean curve cut"
+    return f"{env}: y from {low:g} ({cut})"
+
+
 def fig_learning_curves(
     groups: dict[tuple[str, str], list[Run]],
     cmap: dict[str, str],
@@ -157,6 +164,7 @@ def fig_learning_curves(
     axes = fig.subplots(1, len(envs), squeeze=False)[0]
     for ax, env in zip(axes, envs, strict=True):
         tops: list[float] = []
+        lows: list[float] = []  # each mean curve's lowest point
         last = 0.0
         members = [(a, rs) for (a, e), rs in groups.items() if e == env]
         for algo, runs in members:
@@ -166,6 +174,7 @@ def fig_learning_curves(
             _plot_band(ax, c, cmap[algo], _group_legend_label(algo, runs))
             ok = np.isfinite(c["lo"])
             tops.append(float(np.nanmax(np.where(ok, c["hi"], c["mean"]))))
+            lows.append(float(np.nanmin(c["mean"])))
             last = max(last, float(c["steps"][-1]))
         if width:
             for b in np.arange(width, last + 1, width):
@@ -174,7 +183,7 @@ def fig_learning_curves(
             low = bottom[env]
             top = max([*tops, low + 50.0])
             ax.set_ylim(low, top + 0.05 * (top - low))
-            title = f"{env}: y from {low:g} (early returns below the axis)"
+            title = zoom_title(env, low, lows)
         else:
             title = f"{env}: mean over seeds, band = 95 % bootstrap CI"
         _label_axes(ax, title, "evaluation return (deterministic policy)", len(members))
