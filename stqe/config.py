@@ -185,6 +185,12 @@ class RunConfig:
     probe_episodes: int = _f(
         3, "stochastic rollouts per evaluation for the critic-bias probe (0 disables)"
     )
+    probe_mc_cutoff: int = _f(
+        0,
+        "bias probe: use only the first c state-action pairs of each rollout, their returns "
+        "still summed to the rollout's end (REDQ: 350 of 1000 steps, so time-limit cuts barely "
+        "bias the MC returns); 0: every pair",
+    )
     eval_max_steps: int = _f(
         10_000, "cut an evaluation episode after this many steps if the env has no time limit"
     )
@@ -323,6 +329,10 @@ def resolve(cfg: Config, act_dim: int, discrete: bool = False) -> Resolved:
         positive(getattr(r, name), name)
     if r.warmup < 0 or r.probe_episodes < 0:
         raise StqeError("warmup and probe_episodes must be >= 0")
+    if r.probe_mc_cutoff < 0:
+        raise StqeError(
+            f"probe_mc_cutoff must be >= 0 (0 uses every pair), got {r.probe_mc_cutoff}"
+        )
     if r.threads < 0:
         raise StqeError(f"threads must be >= 0 (0 keeps torch's default), got {r.threads}")
     if not 0.0 <= o.gamma <= 1.0:

@@ -94,7 +94,8 @@ def eval_row(agent: Agent, env: gym.Env, r: RunConfig, probe: ProbeStreams) -> d
         "knob": agent.knob,
     }
     if r.probe_episodes > 0:
-        b = bias_probe(agent, env, probe.reset_seeds(r.probe_episodes), probe.noise)
+        seeds = probe.reset_seeds(r.probe_episodes)
+        b = bias_probe(agent, env, seeds, probe.noise, cutoff=r.probe_mc_cutoff)
         row.update(
             {
                 "bias_mean": b.bias_mean,
@@ -143,9 +144,12 @@ def bias_probe(
     seeds: Sequence[int | None],
     noise: torch.Generator | None = None,
     max_pairs_per_episode: int = 1000,
+    cutoff: int = 0,
 ) -> BiasResult:
     """REDQ-style critic-bias probe on fresh stochastic rollouts, one per reset seed; actions
-    draw their noise from ``noise`` (the probe's own stream, never the training one)."""
+    draw their noise from ``noise`` (the probe's own stream, never the training one).
+    ``cutoff`` > 0 keeps only the first ``cutoff`` pairs of each rollout, with returns summed
+    to the rollout's end (REDQ's ``n_mc_cutoff``, ALGORITHMS.md §2); 0 keeps every pair."""
     gamma, alpha = agent.cfg.optim.gamma, float(agent.alpha)
     obs_all, act_all, soft_all, plain_all = [], [], [], []
     for seed in seeds:
@@ -166,10 +170,11 @@ def bias_probe(
             lp_l.append(float(logp))
             obs, done = next_obs, bool(term or trunc)
         rew = np.asarray(r_l)
-        soft_all.append(_soft_returns(rew, np.asarray(lp_l), gamma, alpha))
-        plain_all.append(discounted_returns(rew, gamma))
-        obs_all.extend(o_l)
-        act_all.extend(a_l)
+        keep = cutoff if cutoff > 0 else len(r_l)
+        soft_all.append(_soft_returns(rew, np.asarray(lp_l), gamma, alpha)[:keep])
+        plain_all.append(discounted_returns(rew, gamma)[:keep])
+        obs_all.extend(o_l[:keep])
+        act_all.extend(a_l[:keep])
     obs_t = torch.as_tensor(np.stack(obs_all), device=agent.device)
     act_t = torch.as_tensor(np.stack(act_all), device=agent.device)
     q = agent.q_estimate(obs_t, act_t, "all").cpu().numpy().astype(np.float64)
