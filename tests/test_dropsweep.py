@@ -187,3 +187,50 @@ def test_same_winner_everywhere_is_said_plainly(tmp_path: Path) -> None:
     groups = group_runs([load_run(p) for p in find_runs([tmp_path])])
     lines = "\n".join(dropsweep.markdown(dropsweep.drop_sweep(groups)))
     assert "the best fixed K is the same in every env" in lines
+
+
+def test_a_sweep_in_progress_names_what_it_has_not_run(tmp_path: Path) -> None:
+    """A report over a sweep in progress: its sweep.json plans aqe-k5 on Hopper-v5 (no run
+    directory yet), so the best fixed K of the finished ones (aqe-k2 over aqe-k0) is said to be
+    chosen without it. A finished entry (a reused run), an entry whose run directory exists,
+    and a malformed entry are not listed; a directory without sweep.json adds nothing."""
+    from stqe.experiments.runs import SWEEP_FILE, planned_runs
+    from stqe.experiments.sweeper import SWEEP_FILE as SWEEPER_FILE
+
+    assert SWEEP_FILE == SWEEPER_FILE  # one name, written twice to keep gymnasium out
+    root = tmp_path / "sweep"
+    for label, values in (("aqe-k0", [100, 110, 120]), ("aqe-k2", [200, 210, 220]),
+                          ("stqe", [150, 160, 170])):  # fmt: skip
+        for seed, v in enumerate(values):
+            _run(root, label, "Hopper-v5", seed, v)
+    entries = [
+        {"run_dir": "aqe-k0/Hopper-v5/s0", "label": "aqe-k0", "env": "Hopper-v5", "seed": 0,
+         "status": "finished"},
+        {"run_dir": "sac/Hopper-v5/s0", "label": "sac", "env": "Hopper-v5", "seed": 0,
+         "status": "finished"},  # reused from elsewhere: finished, no directory here
+        {"run_dir": "aqe-k2/Hopper-v5/s1", "label": "aqe-k2", "env": "Hopper-v5", "seed": 1,
+         "status": "running"},  # its directory exists with results
+        *[{"run_dir": f"aqe-k5/Hopper-v5/s{s}", "label": "aqe-k5", "env": "Hopper-v5",
+           "seed": s, "status": "pending"} for s in (0, 2)],
+        {"run_dir": "sac/Walker2d-v5/s0", "label": "sac", "env": "Walker2d-v5", "seed": 0,
+         "status": "pending"},
+        "not an entry",
+    ]  # fmt: skip
+    (root / SWEEP_FILE).write_text(json.dumps({"format": "stqe-sweep-v1", "runs": entries}))
+    planned = planned_runs([root, root / "aqe-k0"])
+    assert [(p["label"], p["env"], p["seed"]) for p in planned] == [
+        ("aqe-k5", "Hopper-v5", 0), ("aqe-k5", "Hopper-v5", 2), ("sac", "Walker2d-v5", 0)
+    ]  # fmt: skip
+    text = report.write_report([root], tmp_path / "rep", command="stqe report sweep").read_text()
+    fixed_k = text[text.index("## Fixed K against tuned K") : text.index("## Final return")]
+    assert (
+        "Planned by a sweep in these envs, no results yet: aqe-k5 on Hopper-v5 (seeds 0, 2). "
+        "The best and the worst fixed K below are chosen among the fixed K with finished runs"
+    ) in fixed_k  # Walker2d-v5 is not an env of this family
+    assert "| Hopper-v5 | aqe-k2 (K = 2) **best K** |" in fixed_k
+    assert "Planned by a sweep (its sweep.json), no results yet: 3 run(s)." in text
+    assert f"| {root} | aqe-k5 | Hopper-v5 | 0, 2 |" in text
+    assert f"| {root} | sac | Walker2d-v5 | 0 |" in text
+    (root / SWEEP_FILE).write_text("{not json")
+    assert planned_runs([root]) == []
+    assert "Planned by a sweep" not in report.write_report([root], tmp_path / "r2").read_text()

@@ -33,7 +33,7 @@ import numpy as np
 from stqe.experiments import stats
 from stqe.experiments.formatting import _ci, _md_table, _num
 from stqe.experiments.pairs import verdict
-from stqe.experiments.runs import Run, _algo_key, _envs
+from stqe.experiments.runs import Run, _algo_key, _envs, planned_by_group
 
 #: Config fields that may differ inside a drop family (plus the whole calibrator section).
 FREE_FIELDS = {
@@ -243,8 +243,27 @@ def _summ(s: dict[str, Any], digits: int = 1, signed: bool = False) -> str:
     return f"{s['mean']:{fmt}} {_ci(s, fmt)}, n={s['n']}"
 
 
-def markdown(families: list[dict[str, Any]]) -> list[str]:
-    """report.md's section "Fixed K against tuned K" (nothing without a drop family)."""
+def _not_started(fam: dict[str, Any], planned: Sequence[dict[str, Any]]) -> list[str]:
+    """A line naming the runs a sweep plans in the family's envs that have no results yet
+    (runs.planned_runs): the best and worst fixed K are chosen without them."""
+    todo = planned_by_group(p for p in planned if p["env"] in fam["envs"])
+    if not todo:
+        return []
+    runs = "; ".join(
+        f"{label} on {env} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
+        for (_, label, env), seeds in sorted(todo.items())
+    )
+    return [
+        f"Planned by a sweep in these envs, no results yet: {runs}. The best and the worst "
+        "fixed K below are chosen among the fixed K with finished runs, and may change as the "
+        "rest finish.",
+        "",
+    ]
+
+
+def markdown(families: list[dict[str, Any]], planned: Sequence[dict[str, Any]] = ()) -> list[str]:
+    """report.md's section "Fixed K against tuned K" (nothing without a drop family);
+    ``planned``: the runs a sweep plans without results yet (runs.planned_runs)."""
     lines: list[str] = []
     for fam in families:
         fixed = ", ".join(_k(fam, k) for k in fam["fixed"])
@@ -259,6 +278,7 @@ def markdown(families: list[dict[str, Any]]) -> list[str]:
             "Verdicts: the `--pair` rule (interval excludes 0 and paired t-test p < 0.05, at "
             "least 3 pairs).",
             "",
+            *_not_started(fam, planned),
         ]
         rows = []
         for env, t in fam["envs"].items():

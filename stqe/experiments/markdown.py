@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from stqe.experiments import stats
@@ -10,9 +11,30 @@ from stqe.experiments.dropsweep import markdown as dropsweep_markdown
 from stqe.experiments.figures import zoom_bottom
 from stqe.experiments.formatting import _ci, _md_table, _num, _verdict_text
 from stqe.experiments.pairs import markdown as pairs_markdown
-
+from stqe.experiments.runs import planned_by_group
 
 # ================================================================================== formatting
+
+
+def planned_markdown(planned: Sequence[dict[str, Any]]) -> list[str]:
+    """The runs a sweep (its sweep.json) plans that have no run directory with results yet."""
+    if not planned:
+        return []
+    rows = [
+        [sweep, label, env, ", ".join(str(x) for x in seeds)]
+        for (sweep, label, env), seeds in sorted(
+            planned_by_group(planned).items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1])
+        )
+    ]
+    return [
+        f"Planned by a sweep (its sweep.json), no results yet: {len(planned)} run(s). No table "
+        "above counts them.",
+        "",
+        *_md_table(["sweep", "group", "env", "seeds"], rows),
+        "",
+    ]
+
+
 def _probe_cell(s: dict[str, Any] | None) -> str:
     if not s or s["n"] == 0:
         return "—"
@@ -132,7 +154,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         lines += [*_md_table(header, rows), ""]
 
     lines += pairs_markdown(data.get("paired_differences") or [], p["ci"])
-    lines += dropsweep_markdown(data.get("drop_sweep") or [])
+    lines += dropsweep_markdown(data.get("drop_sweep") or [], data.get("planned") or [])
     lines += [
         "## Final return (finished runs only)",
         "",
@@ -283,6 +305,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         ]
     else:
         lines += ["None: every run is finished.", ""]
+    lines += planned_markdown(data.get("planned") or [])
     no_status = [r["path"] for r in data["runs"] if r["status_source"] != "status.json"]
     if no_status:
         lines += [

@@ -58,6 +58,7 @@ from stqe.experiments.runs import (
     find_runs,
     group_runs,
     load_run,
+    planned_runs,
 )
 from stqe.experiments.tables import (
     DEFAULT_THRESHOLD,
@@ -168,6 +169,7 @@ def build_report(
         "calibration": calibration_table(groups),
         "calibration_stages": calibration_stages(groups, stage),
         "unfinished": unfinished_runs([r for rs in groups.values() for r in rs]),
+        "planned": planned_runs(paths),
         "steps_to_threshold": {
             "threshold": env_thresholds(_envs(groups), threshold),
             "groups": threshold_table(groups, threshold),

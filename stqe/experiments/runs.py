@@ -30,6 +30,9 @@ EVAL_REQUIRED = ("env_step", "return_mean")
 CALIB_REQUIRED = ("env_step", "knob_after", "drop", "bias_normalized")
 #: What to do about a CSV log the report refuses.
 CSV_FIX = "regenerate it with `stqe train` or leave its run directory out of the report"
+#: A sweep's state file in its output directory (= experiments.sweeper.SWEEP_FILE; not imported
+#: from there, which would load gymnasium into the report).
+SWEEP_FILE = "sweep.json"
 
 
 # ================================================================================ reading runs
@@ -113,6 +116,39 @@ def find_runs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
                 seen.add(key)
                 found.append(h)
     return found
+
+
+def planned_runs(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]:
+    """Runs a sweep plans but has not started: the entries of each path's ``sweep.json`` that
+    are not finished and have no run directory yet, as ``{"sweep", "label", "env", "seed"}``.
+    Without them a report over a sweep in progress cannot tell a variant nobody ran yet from one
+    the sweep never had. A missing or unreadable sweep.json adds nothing: the run directories
+    stay the record."""
+    out: list[dict[str, Any]] = []
+    for raw in paths:
+        base = Path(raw)
+        try:
+            entries = json.loads((base / SWEEP_FILE).read_text(encoding="utf-8")).get("runs")
+        except (OSError, ValueError, AttributeError):
+            continue
+        for e in entries if isinstance(entries, list) else []:
+            if not isinstance(e, dict) or e.get("status") == "finished":
+                continue
+            rd = e.get("run_dir")
+            if not isinstance(rd, str) or is_run_dir(base / rd):
+                continue
+            label = e.get("label") or e.get("algo")
+            out.append({"sweep": str(base), "label": str(label), "env": str(e.get("env")),
+                        "seed": e.get("seed")})  # fmt: skip
+    return out
+
+
+def planned_by_group(planned: Iterable[dict[str, Any]]) -> dict[tuple[str, str, str], list[Any]]:
+    """(sweep, label, env) -> the seeds :func:`planned_runs` found planned there."""
+    out: dict[tuple[str, str, str], list[Any]] = {}
+    for p in planned:
+        out.setdefault((p["sweep"], p["label"], p["env"]), []).append(p["seed"])
+    return out
 
 
 #: eval.csv columns a report reads as returns: an inf or NaN there is refused, never averaged
