@@ -251,7 +251,7 @@ def _not_started(fam: dict[str, Any], planned: Sequence[dict[str, Any]]) -> list
         return []
     runs = "; ".join(
         f"{label} on {env} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
-        for (_, label, env), seeds in sorted(todo.items())
+        for (_, label, env), seeds in todo.items()
     )
     return [
         f"Planned by a sweep in these envs, no results yet: {runs}. The best and the worst "

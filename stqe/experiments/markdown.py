@@ -22,9 +22,7 @@ def planned_markdown(planned: Sequence[dict[str, Any]]) -> list[str]:
         return []
     rows = [
         [sweep, label, env, ", ".join(str(x) for x in seeds)]
-        for (sweep, label, env), seeds in sorted(
-            planned_by_group(planned).items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1])
-        )
+        for (sweep, label, env), seeds in planned_by_group(planned).items()
     ]
     return [
         f"Planned by a sweep (its sweep.json), no results yet: {len(planned)} run(s). No table "

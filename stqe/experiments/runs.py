@@ -144,9 +144,10 @@ def planned_runs(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]
 
 
 def planned_by_group(planned: Iterable[dict[str, Any]]) -> dict[tuple[str, str, str], list[Any]]:
-    """(sweep, label, env) -> the seeds :func:`planned_runs` found planned there."""
+    """(sweep, label, env) -> the seeds :func:`planned_runs` found planned there, ordered by
+    sweep, env, label (the order every listing of them uses)."""
     out: dict[tuple[str, str, str], list[Any]] = {}
-    for p in planned:
+    for p in sorted(planned, key=lambda p: (p["sweep"], p["env"], p["label"])):
         out.setdefault((p["sweep"], p["label"], p["env"]), []).append(p["seed"])
     return out
 
@@ -251,22 +252,14 @@ def cut_at(run: Run, until: int) -> Run:
     ev, calib = _up_to(run.eval, until), _up_to(run.calib, until)
     wall_s, steps_per_s = run_timing(run.path / "train.csv", until)
     config = {**run.config, "run": {**run.config.get("run", {}), "steps": until}}
-    status, reason, reached = run.status, run.reason, run.reached
-    if run.reached >= until:
-        status, reached = "finished", until
-        reason = f"read up to env step {until:,} of its {run.steps:,} (--until)"
-    return dataclasses.replace(
-        run,
-        steps=until,
-        eval=ev,
-        calib=calib,
-        wall_s=wall_s,
-        steps_per_s=steps_per_s,
+    cut = dataclasses.replace(
+        run, steps=until, eval=ev, calib=calib, wall_s=wall_s, steps_per_s=steps_per_s,
         config=config,
-        status=status,
-        reason=reason,
-        reached=reached,
-    )
+    )  # fmt: skip
+    if run.reached < until:
+        return cut
+    reason = f"read up to env step {until:,} of its {run.steps:,} (--until)"
+    return dataclasses.replace(cut, status="finished", reason=reason, reached=until)
 
 
 def segment_seconds(wall: np.ndarray) -> float:
