@@ -203,6 +203,11 @@ def test_a_sweep_in_progress_names_what_it_has_not_run(tmp_path: Path) -> None:
                           ("stqe", [150, 160, 170])):  # fmt: skip
         for seed, v in enumerate(values):
             _run(root, label, "Hopper-v5", seed, v)
+    # a second tuned variant with one unfinished run: in the family, with nothing to score
+    _run(root, "stqe-honest", "Hopper-v5", 0, 90.0)
+    (root / "stqe-honest/Hopper-v5/s0/status.json").write_text(
+        json.dumps({"status": "running", "env_step": 7000, "steps": 10_000})
+    )
     entries = [
         {"run_dir": "aqe-k0/Hopper-v5/s0", "label": "aqe-k0", "env": "Hopper-v5", "seed": 0,
          "status": "finished"},
@@ -231,6 +236,9 @@ def test_a_sweep_in_progress_names_what_it_has_not_run(tmp_path: Path) -> None:
     assert "Planned by a sweep (its sweep.json), no results yet: 3 run(s)." in text
     assert f"| {root} | aqe-k5 | Hopper-v5 | 0, 2 |" in text
     assert f"| {root} | sac | Walker2d-v5 | 0 |" in text
+    assert "tuned: stqe, stqe-honest" in fixed_k
+    assert "P(stqe > fixed K)" in fixed_k
+    assert "P(stqe-honest > fixed K)" not in fixed_k  # no finished run: no empty sentence
     (root / SWEEP_FILE).write_text("{not json")
     assert planned_runs([root]) == []
     assert "Planned by a sweep" not in report.write_report([root], tmp_path / "r2").read_text()

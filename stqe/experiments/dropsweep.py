@@ -358,6 +358,8 @@ def _across_markdown(fam: dict[str, Any]) -> list[str]:
     ]
     for t, row in a["improvement"].items():
         cells = [f"{_k(fam, f)}: {_interval(d)}" for f, d in row.items()]
+        if not cells:  # a tuned variant with no finished run yet: nothing to say
+            continue
         lines += [
             f"Probability of improvement P({t} > fixed K), averaged over envs, stratified "
             f"bootstrap 95 % CI: {'; '.join(cells)}.",
