@@ -125,6 +125,39 @@ def test_tuned_against_best_and_worst_paired_on_seeds(fams: list[dict[str, Any]]
     assert chee["vs_best"]["verdict"] == "aqe-k0 better"
 
 
+def test_the_t_interval_and_undecided_by_hand(fams: list[dict[str, Any]]) -> None:
+    """Hopper stqe − aqe-k5: differences −10, −10, +10, mean −10/3, sd √(400/3), so the
+    interval is −10/3 ± t(.975, 2) · 20/3 = −10/3 ± 28.684. It holds 0 but not −gap/2 = −100:
+    tied, and yet within half the gap of the best K, so more seeds would not change that."""
+    hop = fams[0]["envs"]["Hopper-v5"]["tuned"]["stqe"]
+    lo, hi = hop["vs_best"]["t_interval"]
+    half = 4.302652729911275 * 20 / 3
+    assert (lo, hi) == pytest.approx((-10 / 3 - half, -10 / 3 + half))
+    assert hop["vs_best"]["undecided"] is False
+    assert stats.t_interval([1.0]) == (pytest.approx(np.nan, nan_ok=True),) * 2
+
+
+def test_an_undecided_comparison_is_named(tmp_path: Path) -> None:
+    """aqe-k0 0, 0, 0 and aqe-k2 100, 100, 100 (gap 100); stqe 0, 100, 50. Against the best:
+    −100, 0, −50, mean −50, sd 50, interval −50 ± 4.3027 · 50/√3 = [−174.2, +74.2], which
+    holds 0 and −50: undecided; against the worst the mirror image, [−74.2, +174.2]."""
+    for label, values in (("aqe-k0", [0, 0, 0]), ("aqe-k2", [100, 100, 100]),
+                          ("stqe", [0, 100, 50])):  # fmt: skip
+        for seed, v in enumerate(values):
+            _run(tmp_path, label, "Hopper-v5", seed, v)
+    fams = dropsweep.drop_sweep(group_runs([load_run(p) for p in find_runs([tmp_path])]))
+    d = fams[0]["envs"]["Hopper-v5"]["tuned"]["stqe"]
+    assert d["vs_best"]["t_interval"] == pytest.approx([-174.2, 74.2], abs=0.05)
+    assert d["vs_worst"]["t_interval"] == pytest.approx([-74.2, 174.2], abs=0.05)
+    assert d["vs_best"]["undecided"] is d["vs_worst"]["undecided"] is True
+    text = "\n".join(dropsweep.markdown(fams))
+    assert "| [-174.2, +74.2] undecided |" in text
+    assert (
+        "Undecided, so more seeds would decide: Hopper-v5 (stqe − aqe-k2); "
+        "Hopper-v5 (stqe − aqe-k0)"
+    ) in text
+
+
 def test_across_envs_normalised_scores_iqm_and_improvement(fams: list[dict[str, Any]]) -> None:
     a = fams[0]["across"]
     assert a["best_by_env"] == {"HalfCheetah-v5": "aqe-k0", "Hopper-v5": "aqe-k5"}
@@ -173,6 +206,7 @@ def test_report_has_the_section_and_fig12(grid: Path, tmp_path: Path) -> None:
     assert "## Fixed K against tuned K" in text
     assert "the best fixed K differs between envs" in text
     assert "| Hopper-v5 | stqe − aqe-k0 | +196.7" in text
+    assert "No comparison with 2 or more seeds is undecided" in text
     assert (tmp_path / "rep" / "fig12_drop_by_env.png").read_bytes()[:4] == b"\x89PNG"
     assert "fig12_drop_by_env.png" in text
     data = json.loads((tmp_path / "rep" / "report.json").read_text())

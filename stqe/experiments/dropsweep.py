@@ -109,13 +109,26 @@ def _paired(a: dict[Any, float], b: dict[Any, float], la: str, lb: str) -> dict[
     diffs = [a[s] - b[s] for s in seeds]
     s = stats.summarize(diffs)
     t_p = stats.t_test_p(diffs)
+    t_lo, t_hi = stats.t_interval(diffs)
     return {
         "seeds": seeds,
         "diff": s.to_dict(),
+        "t_interval": [t_lo, t_hi],
         "a_ahead": sum(d > 0 for d in diffs),
         "t_test_p": t_p,
         "verdict": verdict(s, la, lb, t_p),
     }
+
+
+def undecided(p: dict[str, Any], mid: float) -> bool | None:
+    """Whether more seeds could change what a tuned-vs-fixed comparison says: its paired t
+    interval holds both 0 and ``mid``, the midpoint between the best and the worst fixed K
+    (−gap/2 against the best, +gap/2 against the worst), so the data cannot tell whether the
+    tuned variant is nearer the best K or nearer the worst. None with fewer than 2 pairs."""
+    lo, hi = p["t_interval"]
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return None
+    return lo <= min(0.0, mid) and hi >= max(0.0, mid)
 
 
 def env_table(
@@ -162,6 +175,9 @@ def env_table(
         }
         for t in fam["tuned"]
     }
+    for d in out["tuned"].values():
+        d["vs_best"]["undecided"] = undecided(d["vs_best"], -(hi - lo) / 2)
+        d["vs_worst"]["undecided"] = undecided(d["vs_worst"], (hi - lo) / 2)
     return out
 
 
@@ -300,11 +316,11 @@ def markdown(families: list[dict[str, Any]], planned: Sequence[dict[str, Any]] =
                 )
         head = ["env", "variant", "score (mean over evals)", "final return", "normalised"]
         lines += _table(head, rows)
-        rows = []
+        rows, open_, judged = [], [], 0
         for env, t in fam["envs"].items():
             if "best" not in t:
                 missing = ", ".join(t["missing_fixed"])
-                rows.append([env, "—", f"no finished run of {missing} yet", "", ""])
+                rows.append([env, "—", f"no finished run of {missing} yet", "", "", ""])
                 continue
             for tl, d in t["tuned"].items():
                 for which in ("vs_best", "vs_worst"):
@@ -317,15 +333,46 @@ def markdown(families: list[dict[str, Any]], planned: Sequence[dict[str, Any]] =
                             _summ(p["diff"], signed=True),
                             f"{p['a_ahead']}/{len(p['seeds'])}",
                             f"{p['verdict']} (t-test p {_num(p['t_test_p'], 3)})",
+                            _t_cell(p),
                         ]
                     )
+                    if p["undecided"] is not None:
+                        judged += 1
+                    if p["undecided"]:
+                        open_.append(f"{env} ({tl} − {other})")
+        head = ["env", "difference", "mean [95 % CI], n", "tuned ahead", "verdict", "t interval"]
         lines += [
-            "Tuned against the best and the worst fixed K, paired on seeds (score units):",
+            "Tuned against the best and the worst fixed K, paired on seeds (score units; the "
+            "t interval is the paired t-test's 95 % interval, honest at 3 seeds where the "
+            "bootstrap's is too narrow):",
             "",
-            *_table(["env", "difference", "mean [95 % CI], n", "tuned ahead", "verdict"], rows),
+            *_table(head, rows),
+            *_more_seeds(open_, judged),
         ]
         lines += _across_markdown(fam)
     return lines
+
+
+def _t_cell(p: dict[str, Any]) -> str:
+    lo, hi = p["t_interval"]
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return "—"
+    return f"[{lo:+.1f}, {hi:+.1f}]" + (" undecided" if p["undecided"] else "")
+
+
+def _more_seeds(open_: Sequence[str], judged: int) -> list[str]:
+    """The sentence on which comparisons more seeds could change (:func:`undecided`);
+    ``judged``: how many comparisons have 2 or more pairs."""
+    rule = (
+        "undecided means that the t interval holds both 0 and the midpoint between the best "
+        "and the worst fixed K, so the seeds cannot tell whether the tuned variant is nearer "
+        "the best K or the worst"
+    )
+    if not judged:
+        return ["No comparison has 2 or more paired seeds yet, so none is decided.", ""]
+    if not open_:
+        return [f"No comparison with 2 or more seeds is undecided ({rule}).", ""]
+    return [f"Undecided, so more seeds would decide: {'; '.join(open_)} ({rule}).", ""]
 
 
 def _across_markdown(fam: dict[str, Any]) -> list[str]:
@@ -334,7 +381,10 @@ def _across_markdown(fam: dict[str, Any]) -> list[str]:
         return ["No env has finished runs of every fixed K yet.", ""]
     best = "; ".join(f"{e}: {_k(fam, k)}" for e, k in a["best_by_env"].items())
     if a["winner_differs"] is None:
-        premise = "only one env is complete, so whether the best K differs is not known yet"
+        premise = (
+            "only one env has finished runs of the fixed K, so whether the best K differs "
+            "between envs is not known yet"
+        )
     elif a["winner_differs"]:
         premise = "the best fixed K differs between envs (the premise of the question holds)"
     else:

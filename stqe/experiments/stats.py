@@ -140,6 +140,18 @@ def t_test_p(diffs: Sequence[float]) -> float:
         return float(_st().ttest_1samp(x, 0.0).pvalue)
 
 
+def t_interval(diffs: Sequence[float], confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Student-t interval of mean(A − B): mean ± t_{n−1} · sd / √n (sd with ddof 1); (nan, nan)
+    with fewer than 2 pairs. The interval of the paired t-test, which is honest at n = 3 where
+    a percentile bootstrap cannot reach past the smallest and largest difference."""
+    x = _finite(diffs)
+    if x.size < 2:
+        return math.nan, math.nan
+    half = float(_st().t.ppf(0.5 + confidence / 2, x.size - 1)) * float(x.std(ddof=1))
+    half /= math.sqrt(x.size)
+    return float(x.mean()) - half, float(x.mean()) + half
+
+
 # ------------------------------------------------------------------------------ stage binning
 def stage_index(step: float, width: int) -> int:
     """Stage of an evaluation at env step ``step``: i with i·W < step <= (i+1)·W (-1 if <= 0).
