@@ -177,6 +177,24 @@ def test_across_envs_normalised_scores_iqm_and_improvement(fams: list[dict[str, 
     assert poi["aqe-k0"]["ci_low"] <= poi["aqe-k0"]["point"] <= poi["aqe-k0"]["ci_high"]
 
 
+def test_the_best_single_fixed_k_over_envs(fams: list[dict[str, Any]]) -> None:
+    """Normalised per seed: Hopper K0 −.05 0 .05, K2 .45 .50 .55, K5 .95 1 1.05; HalfCheetah
+    K0 .95 1 1.05, K2 .70 .75 .80, K5 −.05 0 .05. Mean over the envs per seed: K0 and K5 .45
+    .50 .55 (mean .5), K2 .575 .625 .675 (.625): one K for both envs would be K2. stqe's
+    per-seed means .825 .90 1.025, so stqe − K2 = .25 .275 .35 (mean .2917); sd .0520,
+    t = 9.71 on 2 degrees of freedom, p = .0104: stqe better."""
+    single = fams[0]["across"]["single"]
+    assert single["label"] == "aqe-k2"
+    assert single["mean_normalized"] == pytest.approx(0.625)
+    p = single["tuned"]["stqe"]
+    assert p["diff"]["values"] == pytest.approx([0.25, 0.275, 0.35])
+    assert p["t_test_p"] == pytest.approx(0.0104, abs=5e-4)
+    assert p["verdict"] == "stqe better"
+    text = "\n".join(dropsweep.markdown(fams))
+    assert "Best single fixed K over these envs (one K kept for every env, chosen with " in text
+    assert "| stqe − aqe-k2 | +0.29 " in text
+
+
 def test_the_estimators_by_hand() -> None:
     x = [np.array([1.0, 2, 3]), np.array([0.0, 0.5, 4, 5])]
     assert float(stats.pooled_iqm(*x)) == pytest.approx(2.1)  # (.5 + 1 + 2 + 3 + 4)/5

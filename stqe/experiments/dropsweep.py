@@ -15,7 +15,9 @@ variants and one tuned variant the report adds (docs/report.md, "Fixed K against
   each variant's normalised score — per env ``(x − worst) / (best − worst)`` with best and
   worst the fixed-K means, so the best fixed K scores 1 and the worst 0 — as the mean over envs
   per seed with a CI over seeds, and as the IQM over all (env, seed) scores with a stratified
-  bootstrap CI; and the probability of improvement P(tuned > fixed K) with a stratified CI.
+  bootstrap CI; the best single fixed K (highest mean normalised score, one K for every env)
+  and each tuned variant minus it, paired on seeds; and the probability of improvement
+  P(tuned > fixed K) with a stratified CI.
 
 The best fixed K is picked on the same runs it is scored on: it is an oracle with hindsight,
 an upper bound for anyone who must choose K before seeing the results. Only finished runs
@@ -207,8 +209,10 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
         out["variants"][label] = {
             "mean_normalized": stats.summarize(per_seed).to_dict(),
             "mean_normalized_seeds": common,
+            "mean_normalized_by_seed": dict(zip(common, per_seed, strict=True)),
             "iqm_normalized": {"point": point, "ci_low": lo, "ci_high": hi},
         }
+    out["single"] = _best_single(fam, out["variants"])
     for t in fam["tuned"]:
         row = {}
         for f in fam["fixed"]:
@@ -221,6 +225,30 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
                 row[f] = {"point": point, "ci_low": lo, "ci_high": hi}
         out["improvement"][t] = row
     return out
+
+
+def _best_single(fam: dict[str, Any], variants: dict[str, Any]) -> dict[str, Any] | None:
+    """The one fixed K a user would keep for every env, picked with hindsight: the highest
+    mean normalised score over envs. Each tuned variant minus it, paired on seeds (per seed
+    the mean normalised score over envs). None when no fixed K has a mean normalised score."""
+    means = {
+        f: variants[f]["mean_normalized"]["mean"]
+        for f in fam["fixed"]
+        if f in variants and math.isfinite(variants[f]["mean_normalized"]["mean"])
+    }
+    if not means:
+        return None
+    k = max(means, key=lambda f: means[f])
+    ref = variants[k]["mean_normalized_by_seed"]
+    return {
+        "label": k,
+        "mean_normalized": means[k],
+        "tuned": {
+            t: _paired(variants[t]["mean_normalized_by_seed"], ref, t, k)
+            for t in fam["tuned"]
+            if t in variants
+        },
+    }
 
 
 def drop_sweep(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]]:
@@ -406,6 +434,7 @@ def _across_markdown(fam: dict[str, Any]) -> list[str]:
             ["variant", "mean normalised [95 % CI], n seeds", "IQM normalised [95 % CI]"], rows
         ),
     ]
+    lines += _single_markdown(fam)
     for t, row in a["improvement"].items():
         cells = [f"{_k(fam, f)}: {_interval(d)}" for f, d in row.items()]
         if not cells:  # a tuned variant with no finished run yet: nothing to say
@@ -428,6 +457,36 @@ def _across_markdown(fam: dict[str, Any]) -> list[str]:
             "",
         ]
     return lines
+
+
+def _single_markdown(fam: dict[str, Any]) -> list[str]:
+    """The best single fixed K over envs against each tuned variant (only with 2+ envs: with
+    one env it is the best K of that env, already in the table above)."""
+    single = fam["across"].get("single")
+    if single is None or len(fam["across"]["envs"]) < 2:
+        return []
+    head = (
+        f"Best single fixed K over these envs (one K kept for every env, chosen with "
+        f"hindsight): {_k(fam, single['label'])}, mean normalised score "
+        f"{single['mean_normalized']:.2f}."
+    )
+    rows = [
+        [
+            f"{t} − {single['label']}",
+            _summ(p["diff"], 2, signed=True),
+            f"{p['a_ahead']}/{len(p['seeds'])}",
+            f"{p['verdict']} (t-test p {_num(p['t_test_p'], 3)})",
+        ]
+        for t, p in single["tuned"].items()
+        if p["seeds"]
+    ]
+    if not rows:
+        return [head, ""]
+    return [
+        f"{head} Each tuned variant minus it, paired on seeds (normalised units):",
+        "",
+        *_table(["difference", "mean [95 % CI], n seeds", "tuned ahead", "verdict"], rows),
+    ]
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
