@@ -7,6 +7,7 @@ status.json, segments.jsonl, checkpoint.pt, model.pt and error.log (:class:`RunF
 from __future__ import annotations
 
 import signal
+import sys
 import traceback
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -198,6 +199,19 @@ def _stop_on_signals() -> Iterator[dict[str, int | None]]:
             signal.signal(sig, old)
 
 
+#: Seconds between progress-bar refreshes when stderr is not a terminal (a log file, a pipe):
+#: tqdm's default 0.1 s writes one carriage-return update per env step at this project's
+#: speeds (a few steps/s), which is megabytes of log over a long run.
+LOG_REFRESH_S = 30.0
+
+
+def bar_interval(stream: Any) -> float:
+    """tqdm's ``mininterval`` for ``stream``: its default on a terminal, else
+    :data:`LOG_REFRESH_S`."""
+    isatty = getattr(stream, "isatty", None)
+    return 0.1 if callable(isatty) and isatty() else LOG_REFRESH_S
+
+
 def run_loop(
     files: list[RunFiles],
     end: int,
@@ -222,6 +236,7 @@ def run_loop(
                 unit="step",
                 dynamic_ncols=True,
                 desc=lead.cfg.algo,
+                mininterval=bar_interval(sys.stderr),
             ) as bar,
         ):
             hooks = _LoopHooks(files, flag, bar, callback, callback_locals, end)

@@ -303,3 +303,23 @@ def test_output_path_under_a_file(capsys, tmp_path):
 def test_bad_input_subprocess(cli):
     rc, _, stderr = cli["discrete"]
     _assert_one_line_error(rc, stderr, "not support discrete action")
+
+
+def test_progress_bar_to_a_log_refreshes_rarely(tmp_path):
+    """stderr that is not a terminal (a log file, a pipe) gets a refresh every 30 s, not one
+    per env step: this run's log holds the first draw, one per evaluation (the return shown
+    beside the bar) and the last, however fast the machine."""
+    from stqe.lifecycle import LOG_REFRESH_S, bar_interval
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    assert bar_interval(io.StringIO()) == LOG_REFRESH_S == 30.0
+    assert bar_interval(Tty()) == 0.1
+    args = [a for a in _train_args("sac", tmp_path) if a != "--no-progress"]
+    stderr = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(stderr):
+        assert main(args) == 0
+    draws = stderr.getvalue().count("\r")
+    assert 2 <= draws <= 2 + 400 // 200 + 1, stderr.getvalue()
