@@ -294,3 +294,37 @@ def test_a_sweep_in_progress_names_what_it_has_not_run(tmp_path: Path) -> None:
     (root / SWEEP_FILE).write_text("{not json")
     assert planned_runs([root]) == []
     assert "Planned by a sweep" not in report.write_report([root], tmp_path / "r2").read_text()
+
+
+def test_a_run_the_sweep_has_grown_is_not_final(tmp_path: Path) -> None:
+    """A study whose TOML grew its steps: s0 finished at 10 000 (status.json says finished),
+    but sweep.json now plans 20 000 for it. The report lists it as unfinished, with the reason,
+    and leaves it out of the final returns; s1, planned at its own 10 000, stays final; --until
+    10000 reads s0 as finished there again."""
+    from stqe.experiments.runs import SWEEP_FILE, held_to_plan, planned_steps
+
+    root = tmp_path / "grown"
+    for seed, v in enumerate([-150.0, -140.0]):
+        _run(root, "stqe", "Pendulum-v1", seed, v)
+    entries = [
+        {"run_dir": "stqe/Pendulum-v1/s0", "label": "stqe", "env": "Pendulum-v1", "seed": 0,
+         "status": "running", "env_step": 10_000, "steps": 20_000},
+        {"run_dir": "stqe/Pendulum-v1/s1", "label": "stqe", "env": "Pendulum-v1", "seed": 1,
+         "status": "finished", "env_step": 10_000, "steps": 10_000},
+        {"run_dir": "stqe/Pendulum-v1/s9", "steps": 20_000},  # no such run directory
+    ]  # fmt: skip
+    (root / SWEEP_FILE).write_text(json.dumps({"format": "stqe-sweep-v1", "runs": entries}))
+    plan = planned_steps([root])
+    assert plan == {(root / "stqe/Pendulum-v1/s0").resolve(): 20_000,
+                    (root / "stqe/Pendulum-v1/s1").resolve(): 10_000}  # fmt: skip
+    s0, s1 = (load_run(root / f"stqe/Pendulum-v1/s{s}") for s in (0, 1))
+    grown = held_to_plan(s0, plan)
+    assert (grown.status, grown.steps, grown.finished) == ("unfinished", 20_000, False)
+    assert "plans 20,000" in grown.reason
+    assert held_to_plan(s1, plan) is s1
+    data = report.build_report([root])[1]
+    assert [u["seed"] for u in data["unfinished"]] == [0]
+    (final,) = data["final_return"]
+    assert (final["n"], final["n_unfinished"], final["values"]) == (1, 1, [-140.0])
+    cut = report.build_report([root], until=10_000)[1]
+    assert cut["unfinished"] == []

@@ -57,8 +57,10 @@ from stqe.experiments.runs import (
     cut_at,
     find_runs,
     group_runs,
+    held_to_plan,
     load_run,
     planned_runs,
+    planned_steps,
 )
 from stqe.experiments.tables import (
     DEFAULT_THRESHOLD,
@@ -149,7 +151,8 @@ def build_report(
         raise StqeError(f"--stage must be a positive number of env steps, got {stage}")
     if until is not None and until <= 0:
         raise StqeError(f"--until must be a positive number of env steps, got {until}")
-    runs = [load_run(p) for p in find_runs(paths)]
+    plan = planned_steps(paths)
+    runs = [held_to_plan(load_run(p), plan) for p in find_runs(paths)]
     if until is not None:
         runs = [cut_at(r, until) for r in runs]
     groups = group_runs(runs)

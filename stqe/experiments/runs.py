@@ -11,7 +11,7 @@ import dataclasses
 import json
 import math
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -118,13 +118,11 @@ def find_runs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
     return found
 
 
-def planned_runs(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]:
-    """Runs a sweep plans but has not started: the entries of each path's ``sweep.json`` that
-    are not finished and have no run directory yet, as ``{"sweep", "label", "env", "seed"}``.
-    Without them a report over a sweep in progress cannot tell a variant nobody ran yet from one
-    the sweep never had. A missing or unreadable sweep.json adds nothing: the run directories
-    stay the record."""
-    out: list[dict[str, Any]] = []
+def _sweep_entries(
+    paths: Iterable[str | os.PathLike[str]],
+) -> Iterator[tuple[Path, dict[str, Any]]]:
+    """(sweep directory, entry) for every dict entry of each path's ``sweep.json``; a missing
+    or unreadable sweep.json adds nothing: the run directories stay the record."""
     for raw in paths:
         base = Path(raw)
         try:
@@ -132,15 +130,54 @@ def planned_runs(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]
         except (OSError, ValueError, AttributeError):
             continue
         for e in entries if isinstance(entries, list) else []:
-            if not isinstance(e, dict) or e.get("status") == "finished":
-                continue
-            rd = e.get("run_dir")
-            if not isinstance(rd, str) or is_run_dir(base / rd):
-                continue
-            label = e.get("label") or e.get("algo")
-            out.append({"sweep": str(base), "label": str(label), "env": str(e.get("env")),
-                        "seed": e.get("seed")})  # fmt: skip
+            if isinstance(e, dict):
+                yield base, e
+
+
+def planned_runs(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]:
+    """Runs a sweep plans but has not started: the entries of each path's ``sweep.json`` that
+    are not finished and have no run directory yet, as ``{"sweep", "label", "env", "seed"}``.
+    Without them a report over a sweep in progress cannot tell a variant nobody ran yet from one
+    the sweep never had."""
+    out: list[dict[str, Any]] = []
+    for base, e in _sweep_entries(paths):
+        rd = e.get("run_dir")
+        if e.get("status") == "finished" or not isinstance(rd, str) or is_run_dir(base / rd):
+            continue
+        label = e.get("label") or e.get("algo")
+        out.append({"sweep": str(base), "label": str(label), "env": str(e.get("env")),
+                    "seed": e.get("seed")})  # fmt: skip
     return out
+
+
+def planned_steps(paths: Iterable[str | os.PathLike[str]]) -> dict[Path, int]:
+    """Run directory (resolved) -> the env steps its sweep plans, from each path's
+    ``sweep.json``. A sweep may grow a study's steps (``steps`` in its TOML); its runs that
+    finished at the old length then say ``finished`` in status.json until it continues them."""
+    out: dict[Path, int] = {}
+    for base, e in _sweep_entries(paths):
+        rd, steps = e.get("run_dir"), e.get("steps")
+        if isinstance(rd, str) and isinstance(steps, int) and is_run_dir(base / rd):
+            out[(base / rd).resolve()] = steps
+    return out
+
+
+def held_to_plan(run: Run, planned: dict[Path, int]) -> Run:
+    """``run`` as unfinished when its sweep plans more env steps than it reached (see
+    :func:`planned_steps`): a run stopped at 20 000 of a sweep that now asks for 70 000 is not
+    a finished 70 000-step run, and its last evaluation is not a final return."""
+    target = planned.get(run.path.resolve(), 0)
+    if not run.finished or target <= run.reached:
+        return run
+    return dataclasses.replace(
+        run,
+        status="unfinished",
+        steps=target,
+        reason=(
+            f"finished at {run.reached:,} steps, but its sweep (sweep.json) plans {target:,}: "
+            "re-run the sweep's command to continue it"
+        ),
+    )
 
 
 def planned_by_group(planned: Iterable[dict[str, Any]]) -> dict[tuple[str, str, str], list[Any]]:
