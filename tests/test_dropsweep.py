@@ -328,3 +328,33 @@ def test_a_run_the_sweep_has_grown_is_not_final(tmp_path: Path) -> None:
     assert (final["n"], final["n_unfinished"], final["values"]) == (1, 1, [-140.0])
     cut = report.build_report([root], until=10_000)[1]
     assert cut["unfinished"] == []
+
+
+def test_a_field_added_since_a_run_started_does_not_split_the_family(tmp_path: Path) -> None:
+    """The robustness grid's fixed-K runs wrote config.json before `probe_mc_cutoff` existed;
+    a tuned run resumed later wrote it (at its default, 0). A missing field reads as its
+    default, so they stay one family; a real difference in it still splits them."""
+    for label, values in (("aqe-k0", [1, 2, 3]), ("aqe-k2", [5, 6, 7]), ("stqe", [4, 5, 6])):
+        for seed, v in enumerate(values):
+            _run(tmp_path, label, "Hopper-v5", seed, v)
+    for path in (tmp_path / "aqe-k0").rglob("config.json"):
+        cfg = json.loads(path.read_text())
+        del cfg["run"]["probe_mc_cutoff"]
+        path.write_text(json.dumps(cfg))
+    fams = dropsweep.drop_sweep(group_runs([load_run(p) for p in find_runs([tmp_path])]))
+    assert [f["fixed"] for f in fams] == [{"aqe-k0": 0.0, "aqe-k2": 2.0}]
+    assert fams[0]["tuned"] == ["stqe"]
+    for path in (tmp_path / "stqe").rglob("config.json"):
+        cfg = json.loads(path.read_text())
+        cfg["run"]["probe_mc_cutoff"] = 350
+        path.write_text(json.dumps(cfg))
+    assert dropsweep.drop_sweep(group_runs([load_run(p) for p in find_runs([tmp_path])])) == []
+
+
+def test_a_probability_of_zero_is_printed() -> None:
+    """P(tuned > K) = 0 (every tuned run below every fixed-K run) is a result, not a blank."""
+    nan = float("nan")
+    assert dropsweep._interval({"point": 0.0, "ci_low": nan, "ci_high": nan}) == "0.00 (n<2)"
+    assert dropsweep._interval({"point": 0.0, "ci_low": 0.0, "ci_high": 0.5}) == "0.00 [0.00, 0.50]"
+    assert dropsweep._interval({"point": nan, "ci_low": nan, "ci_high": nan}) == "—"
+    assert dropsweep._interval({}) == "—"

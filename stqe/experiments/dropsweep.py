@@ -26,12 +26,14 @@ count. Bias sign conventions do not enter here.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from stqe.config import Config
 from stqe.experiments import stats
 from stqe.experiments.formatting import _ci, _md_table, _num
 from stqe.experiments.pairs import verdict
@@ -51,10 +53,28 @@ FREE_FIELDS = {
 DROP_RULES = ("mean_of_lowest", "truncated_quantiles")
 
 
+@functools.cache
+def _defaults() -> dict[str, Any]:
+    """Every config field at its dataclass default (stqe.config.Config)."""
+    return Config(algo="custom").to_dict()
+
+
+def with_defaults(cfg: dict[str, Any]) -> dict[str, Any]:
+    """``cfg`` with each field it lacks at its default. A config.json written before a field
+    existed lacks it, and the run ran as the default (a new field keeps the old behaviour), so
+    an older run and a newer one of the same settings fall in one family."""
+    out = dict(cfg)
+    for sec, body in _defaults().items():
+        if isinstance(body, dict) and isinstance(cfg.get(sec, {}), dict):
+            out[sec] = {**body, **cfg.get(sec, {})}
+    return out
+
+
 def _family_key(cfg: dict[str, Any]) -> str:
-    """Every config field a family shares, as one comparable string."""
+    """Every config field a family shares, as one comparable string (missing fields at their
+    defaults, :func:`with_defaults`)."""
     parts = []
-    for sec, body in sorted(cfg.items()):
+    for sec, body in sorted(with_defaults(cfg).items()):
         if sec == "calibrator":
             continue
         if not isinstance(body, dict):
@@ -272,7 +292,8 @@ def _k(fam: dict[str, Any], label: str) -> str:
 
 
 def _interval(d: dict[str, Any], digits: int = 2) -> str:
-    if not math.isfinite(d.get("point") or math.nan):
+    point = d.get("point")
+    if point is None or not math.isfinite(point):  # a point of 0.0 is a value, not a blank
         return "—"
     if not math.isfinite(d["ci_low"]):
         return f"{d['point']:.{digits}f} (n<2)"
