@@ -380,8 +380,11 @@ def test_steps_may_grow(local_sweep: tuple[list[str], Path]) -> None:
     """A larger --steps continues a finished run from its checkpoint (in-process here)."""
     argv, out = local_sweep
     spec = load_toml(argv[0], flags={**TINY, "steps": 300}, out=out, algos=["sac"], seeds="1")
-    [state] = Sweep(spec).plan()
+    sweep = Sweep(spec)
+    [state] = sweep.plan()
     assert state.status == "pending" and state.env_step == 200  # not skipped: it continues
+    sweep._reconcile()  # stopped before it was handed out: its status.json says finished at 200
+    assert state.status == "pending", "a run the sweep grew is not finished until it continues"
     run = out / "sac/Pendulum-v1/s1"
     res = run_one(str(run), state.config, 1, tensorboard=False)
     assert (res["action"], res["status"], res["env_step"]) == ("resumed", "finished", 300), res

@@ -254,6 +254,8 @@ class Sweep:
         s.status = str(st.get("status"))
         s.env_step = int(st.get("env_step") or 0)
         s.reason = str(st.get("reason") or "")
+        if s.status == "finished" and s.env_step < int(s.config["run"]["steps"]):
+            s.status = "pending"  # finished at fewer steps than the sweep now asks (as plan_runs)
 
     def _reconcile(self) -> None:
         """Runs with no result of this invocation (stopped before a result came back)."""
