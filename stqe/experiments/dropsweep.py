@@ -26,14 +26,12 @@ count. Bias sign conventions do not enter here.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from stqe.config import Config
 from stqe.experiments import stats
 from stqe.experiments.formatting import _ci, _md_table, _num
 from stqe.experiments.pairs import verdict
@@ -53,28 +51,11 @@ FREE_FIELDS = {
 DROP_RULES = ("mean_of_lowest", "truncated_quantiles")
 
 
-@functools.cache
-def _defaults() -> dict[str, Any]:
-    """Every config field at its dataclass default (stqe.config.Config)."""
-    return Config(algo="custom").to_dict()
-
-
-def with_defaults(cfg: dict[str, Any]) -> dict[str, Any]:
-    """``cfg`` with each field it lacks at its default. A config.json written before a field
-    existed lacks it, and the run ran as the default (a new field keeps the old behaviour), so
-    an older run and a newer one of the same settings fall in one family."""
-    out = dict(cfg)
-    for sec, body in _defaults().items():
-        if isinstance(body, dict) and isinstance(cfg.get(sec, {}), dict):
-            out[sec] = {**body, **cfg.get(sec, {})}
-    return out
-
-
 def _family_key(cfg: dict[str, Any]) -> str:
-    """Every config field a family shares, as one comparable string (missing fields at their
-    defaults, :func:`with_defaults`)."""
+    """Every config field a family shares, as one comparable string (fields a config.json
+    lacks read as their defaults: runs.with_defaults, in load_run)."""
     parts = []
-    for sec, body in sorted(with_defaults(cfg).items()):
+    for sec, body in sorted(cfg.items()):
         if sec == "calibrator":
             continue
         if not isinstance(body, dict):
@@ -228,7 +209,6 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
         )
         out["variants"][label] = {
             "mean_normalized": stats.summarize(per_seed).to_dict(),
-            "mean_normalized_seeds": common,
             "mean_normalized_by_seed": dict(zip(common, per_seed, strict=True)),
             "iqm_normalized": {"point": point, "ci_low": lo, "ci_high": hi},
         }
@@ -365,7 +345,7 @@ def markdown(families: list[dict[str, Any]], planned: Sequence[dict[str, Any]] =
                 )
         head = ["env", "variant", "score (mean over evals)", "final return", "normalised"]
         lines += _table(head, rows)
-        rows, open_, judged = [], [], 0
+        rows, judged = [], []
         for env, t in fam["envs"].items():
             if "best" not in t:
                 missing = ", ".join(t["missing_fixed"])
@@ -375,20 +355,8 @@ def markdown(families: list[dict[str, Any]], planned: Sequence[dict[str, Any]] =
                 for which in ("vs_best", "vs_worst"):
                     other = t["best" if which == "vs_best" else "worst"]
                     p = d[which]
-                    rows.append(
-                        [
-                            env,
-                            f"{tl} − {other}",
-                            _summ(p["diff"], signed=True),
-                            f"{p['a_ahead']}/{len(p['seeds'])}",
-                            f"{p['verdict']} (t-test p {_num(p['t_test_p'], 3)})",
-                            _t_cell(p),
-                        ]
-                    )
-                    if p["undecided"] is not None:
-                        judged += 1
-                    if p["undecided"]:
-                        open_.append(f"{env} ({tl} − {other})")
+                    rows.append([env, f"{tl} − {other}", *_pair_cells(p), _t_cell(p)])
+                    judged.append((f"{env} ({tl} − {other})", p["undecided"]))
         head = ["env", "difference", "mean [95 % CI], n", "tuned ahead", "verdict", "t interval"]
         lines += [
             "Tuned against the best and the worst fixed K, paired on seeds (score units; the "
@@ -396,28 +364,38 @@ def markdown(families: list[dict[str, Any]], planned: Sequence[dict[str, Any]] =
             "bootstrap's is too narrow):",
             "",
             *_table(head, rows),
-            *_more_seeds(open_, judged),
+            *_more_seeds(judged),
         ]
         lines += _across_markdown(fam)
     return lines
 
 
+def _pair_cells(p: dict[str, Any], digits: int = 1) -> list[str]:
+    """A paired difference's cells (:func:`_paired`): mean [CI], n; tuned ahead; verdict."""
+    return [
+        _summ(p["diff"], digits, signed=True),
+        f"{p['a_ahead']}/{len(p['seeds'])}",
+        f"{p['verdict']} (t-test p {_num(p['t_test_p'], 3)})",
+    ]
+
+
 def _t_cell(p: dict[str, Any]) -> str:
-    lo, hi = p["t_interval"]
-    if not (math.isfinite(lo) and math.isfinite(hi)):
+    if p["undecided"] is None:  # no t interval with fewer than 2 pairs
         return "—"
+    lo, hi = p["t_interval"]
     return f"[{lo:+.1f}, {hi:+.1f}]" + (" undecided" if p["undecided"] else "")
 
 
-def _more_seeds(open_: Sequence[str], judged: int) -> list[str]:
-    """The sentence on which comparisons more seeds could change (:func:`undecided`);
-    ``judged``: how many comparisons have 2 or more pairs."""
+def _more_seeds(judged: Sequence[tuple[str, bool | None]]) -> list[str]:
+    """The sentence on which comparisons more seeds could change; ``judged``: (comparison,
+    :func:`undecided`) for every tuned-vs-fixed comparison."""
+    open_ = [name for name, u in judged if u]
     rule = (
         "undecided means that the t interval holds both 0 and the midpoint between the best "
         "and the worst fixed K, so the seeds cannot tell whether the tuned variant is nearer "
         "the best K or the worst"
     )
-    if not judged:
+    if all(u is None for _, u in judged):
         return ["No comparison has 2 or more paired seeds yet, so none is decided.", ""]
     if not open_:
         return [f"No comparison with 2 or more seeds is undecided ({rule}).", ""]
@@ -492,12 +470,7 @@ def _single_markdown(fam: dict[str, Any]) -> list[str]:
         f"{single['mean_normalized']:.2f}."
     )
     rows = [
-        [
-            f"{t} − {single['label']}",
-            _summ(p["diff"], 2, signed=True),
-            f"{p['a_ahead']}/{len(p['seeds'])}",
-            f"{p['verdict']} (t-test p {_num(p['t_test_p'], 3)})",
-        ]
+        [f"{t} − {single['label']}", *_pair_cells(p, 2)]
         for t, p in single["tuned"].items()
         if p["seeds"]
     ]

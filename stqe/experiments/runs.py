@@ -8,6 +8,7 @@ algorithm, environment); the runs of a group are its seeds.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -18,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from stqe.config import Config
 from stqe.csvlog import read_csv_columns as read_csv_columns
 from stqe.errors import StqeError
 from stqe.experiments import stats
@@ -55,7 +57,7 @@ class Run:
     reached: int  # env steps reached (status.json, else the last evaluation)
     wall_s: float = math.nan  # compute time over every process that ran it (train.csv)
     steps_per_s: float = math.nan  # median training speed after the warm-up (train.csv)
-    config: dict[str, Any] = field(default_factory=dict)  # config.json as read
+    config: dict[str, Any] = field(default_factory=dict)  # config.json, gaps at defaults
 
     @property
     def last_eval_step(self) -> int:
@@ -81,6 +83,23 @@ class Run:
                 )
             )
         return float(self.last_eval_step)
+
+
+@functools.cache
+def _defaults() -> dict[str, Any]:
+    """Every config field at its dataclass default (stqe.config.Config)."""
+    return Config(algo="custom").to_dict()
+
+
+def with_defaults(cfg: dict[str, Any]) -> dict[str, Any]:
+    """``cfg`` with each field it lacks at its default. A config.json written before a field
+    existed lacks it, and the run ran as the default (a new field keeps the old behaviour), so
+    an older run and a newer one of the same settings read alike (e.g. in one drop family)."""
+    out = dict(cfg)
+    for sec, body in _defaults().items():
+        if isinstance(body, dict) and isinstance(cfg.get(sec, {}), dict):
+            out[sec] = {**body, **cfg.get(sec, {})}
+    return out
 
 
 def is_run_dir(path: Path) -> bool:
@@ -249,7 +268,7 @@ def load_run(path: str | os.PathLike[str]) -> Run:
         steps = int(st.get("steps") or steps)
     wall_s, steps_per_s = run_timing(run_dir / "train.csv")
     return Run(
-        config=cfg,
+        config=with_defaults(cfg),
         wall_s=wall_s,
         steps_per_s=steps_per_s,
         path=run_dir,
