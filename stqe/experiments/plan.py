@@ -106,14 +106,19 @@ def _reused(spec: SweepSpec, run: RunSpec, cfg: dict[str, Any]) -> Path | None:
             same = not config_conflicts(old, cfg)
         except (OSError, ValueError, StqeError):
             continue
-        if (
-            same
-            and st is not None
-            and st.get("status") == "finished"
-            and int(st.get("env_step") or 0) >= int(cfg["run"]["steps"])
-        ):
+        if same and st is not None and sweep_status(st, int(cfg["run"]["steps"])) == "finished":
             return path
     return None
+
+
+def sweep_status(st: dict[str, Any], steps: int) -> str:
+    """A status.json's status as a sweep that asks for ``steps`` counts it: ``finished`` at
+    fewer env steps is ``pending``, since it continues from its checkpoint
+    (:func:`stqe.rundir.decide`: resume)."""
+    status = str(st.get("status"))
+    if status == "finished" and int(st.get("env_step") or 0) < steps:
+        return "pending"
+    return status
 
 
 def todo_order(spec: SweepSpec, states: Sequence[RunState]) -> list[int]:

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from stqe.errors import StqeError
-from stqe.experiments.plan import RunState, plan_runs, todo_order
+from stqe.experiments.plan import RunState, plan_runs, sweep_status, todo_order
 from stqe.experiments.progress import RATE_MIN_S, RATE_WINDOW_S, Progress, _duration
 from stqe.experiments.spec import SweepSpec
 from stqe.fsio import save_json
@@ -251,11 +251,9 @@ class Sweep:
         if st is None:
             s.status, s.reason = "pending", "not started"
             return
-        s.status = str(st.get("status"))
+        s.status = sweep_status(st, int(s.config["run"]["steps"]))
         s.env_step = int(st.get("env_step") or 0)
         s.reason = str(st.get("reason") or "")
-        if s.status == "finished" and s.env_step < int(s.config["run"]["steps"]):
-            s.status = "pending"  # finished at fewer steps than the sweep now asks (as plan_runs)
 
     def _reconcile(self) -> None:
         """Runs with no result of this invocation (stopped before a result came back)."""
