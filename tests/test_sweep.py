@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 import signal
 import subprocess
@@ -21,7 +22,7 @@ from typing import Any
 import pytest
 
 from stqe.errors import StqeError
-from stqe.experiments.progress import Progress
+from stqe.experiments.progress import Progress, time_left_s
 from stqe.experiments.runner import run_one
 from stqe.experiments.spec import from_flags, load_toml, parse_seeds
 from stqe.experiments.sweep import Sweep, main
@@ -135,8 +136,9 @@ def test_progress_in_a_log_file_prints_on_change_and_periodically(tmp_path: Path
     for s in sweep.states:
         s.env_step += 5800  # the rate is over the recent window: 11 600 steps in 580 s
     sweep._show()
-    # 2 runs of 20 000 steps at 7000: 26 000 steps left at 20 steps/s = 1300 s
-    assert sweep.steps_left() == 26_000
+    # 2 runs of 20 000 steps at 7000, each at its own 10 steps/s: 13 000 s of run time each,
+    # shared by the 2 running workers: 1300 s
+    assert sweep.time_left(20.0) == pytest.approx(1300.0)
     assert (
         stream.getvalue()
         .splitlines()[-1]
@@ -147,7 +149,7 @@ def test_progress_in_a_log_file_prints_on_change_and_periodically(tmp_path: Path
     sweep._show()
     lines = stream.getvalue().splitlines()
     assert len(lines) == 3 and lines[-1].startswith("stqe sweep: 1/2 done"), lines
-    assert sweep.steps_left() == 13_000  # the finished run no longer counts
+    assert sweep.time_left(10.0) == pytest.approx(1300.0)  # the finished run no longer counts
     # the rate is taken between the moments the total moved: polls in between change nothing
     now[0] = 650.0
     assert sweep.rate() == pytest.approx(20.0)
@@ -156,6 +158,53 @@ def test_progress_in_a_log_file_prints_on_change_and_periodically(tmp_path: Path
     now[0] = 960.0
     sweep.states[1].env_step += 500  # one log_every jump after the stall
     assert sweep.rate() == pytest.approx(500 / 360)  # between the moves at 600 s and 960 s
+
+
+def test_time_left_times_each_run_at_the_speed_of_its_variant() -> None:
+    """A run's own speed first, then its variant's finished runs on its env, then on any env,
+    then the fallback; the run-seconds shared by the jobs (numbers by hand)."""
+    measured = [
+        ("sac", "Hopper-v5", 40.0),
+        ("sac", "Hopper-v5", 50.0),  # median 45
+        ("stqe", "Hopper-v5", 5.0),
+        ("stqe", "Walker2d-v5", 4.0),
+        ("aqe", "Hopper-v5", math.nan),  # a run without a speed counts for nothing
+    ]
+    runs = [
+        (9000, "sac", "Hopper-v5", None),  # 9000 / 45 = 200 s
+        (1000, "stqe", "Hopper-v5", 2.0),  # its own speed: 500 s
+        (4500, "stqe", "HalfCheetah-v5", None),  # stqe on any env: median(5, 4) = 4.5 -> 1000 s
+        (300, "aqe", "Hopper-v5", None),  # nothing measured: the fallback 3 -> 100 s
+        (0, "redq", "Hopper-v5", None),  # nothing left
+    ]
+    assert time_left_s(runs, measured, 3.0, 1) == pytest.approx(1800.0)
+    assert time_left_s(runs, measured, 3.0, 2) == pytest.approx(900.0)
+    assert time_left_s(runs, measured, 0.0, 2) == math.inf  # a run with no speed at all
+    assert time_left_s(runs[:3], measured, 0.0, 0) == pytest.approx(1700.0)  # jobs >= 1
+
+
+def test_time_left_of_a_sweep_reads_the_finished_runs_speed(tmp_path: Path) -> None:
+    """After a cheap SAC run finished, the ensemble runs to come are timed at the ensemble's
+    own finished speed, not at SAC's (the estimate once read 13 h for 127 h of runs)."""
+    sweep = Sweep(from_flags(["sac", "stqe"], ["Pendulum-v1"], "0-1", tmp_path / "sw"))
+    sweep.plan()
+    by = {(s.spec.algo, s.spec.seed): s for s in sweep.states}
+    for algo, rate in (("sac", 40.0), ("stqe", 4.0)):
+        done = by[algo, 0]
+        done.status, done.env_step = "finished", int(done.config["run"]["steps"])
+        done.path.mkdir(parents=True)
+        rows = ["env_step,grad_step,env_steps_per_s,wall_time", "500,0,2000,1"]
+        rows += [f"{1000 * k},{1000 * k - 500},{rate + k % 2},{k * 10}" for k in range(1, 6)]
+        (done.path / "train.csv").write_text("\n".join(rows) + "\n")
+    # medians of the trained windows (their row and the one before both trained): k = 2..5
+    speed = {"sac": 40.5, "stqe": 4.5}
+    want = sum(
+        (int(s.config["run"]["steps"]) - int(s.config["run"]["warmup"])) / speed[s.spec.algo]
+        for s in (by["sac", 1], by["stqe", 1])
+    )
+    assert sweep.time_left(40.0) == pytest.approx(want)
+    sweep.jobs = 2
+    assert sweep.time_left(40.0) == pytest.approx(want / 2)
 
 
 def test_flags_and_toml_give_the_same_runs(tmp_path: Path) -> None:

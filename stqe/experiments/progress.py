@@ -5,9 +5,11 @@ redrawn in place on a terminal, printed on change and periodically in a log (doc
 from __future__ import annotations
 
 import math
+import statistics
 import sys
 import time
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Sequence
 from typing import TextIO
 
 RATE_WINDOW_S = 300.0  # steps/s over the moves of the last 5 minutes
@@ -22,6 +24,69 @@ def _duration(seconds: float) -> str:
     if seconds < 5400:
         return f"{seconds / 60:.0f} min"
     return f"{seconds / 3600:.1f} h"
+
+
+class MoveRate:
+    """Steps per second of a counter that moves in jumps (a run's status.json ``env_step``
+    moves every ``log_every`` steps, a jump every ~50 s for a 1-thread STQE run): taken
+    between the moments the counter moved, over the last ``RATE_WINDOW_S``, since polling
+    instants would count 0, 1 or 2 jumps per window and swing the rate."""
+
+    def __init__(self) -> None:
+        self._samples: deque[tuple[float, int]] = deque()
+
+    def rate(self, now: float, total: int) -> float | None:
+        """Record ``total`` at ``now``; the rate, None until two moves ``RATE_MIN_S`` apart
+        were seen, 0 once nothing moved for a whole window."""
+        if not self._samples or total != self._samples[-1][1]:
+            self._samples.append((now, total))
+        while len(self._samples) > 2 and now - self._samples[0][0] > RATE_WINDOW_S:
+            self._samples.popleft()
+        (t0, d0), (t1, d1) = self._samples[0], self._samples[-1]
+        if t1 - t0 < RATE_MIN_S:
+            return None
+        if now - t1 > RATE_WINDOW_S:
+            return 0.0  # stalled
+        return (d1 - d0) / (t1 - t0)
+
+
+def time_left_s(
+    runs: Sequence[tuple[int, str, str, float | None]],
+    measured: Sequence[tuple[str, str, float]],
+    fallback: float,
+    jobs: int,
+) -> float:
+    """Seconds until the unfinished runs are done (docs/sweep.md "Progress").
+
+    ``runs`` holds, per unfinished run, (env steps left, label, env, its own speed when it is
+    running and measured, else None); ``measured`` the median env steps/s of finished runs as
+    (label, env, speed). A run is timed at its own speed, else at the median of the finished
+    runs of its label on its env, else of its label on any env, else at ``fallback`` (the
+    running runs' mean speed). Variants of one sweep differ ten-fold in cost (SAC at G = 1
+    beside an ensemble at G = 5), so one summed rate for all would be as wrong. The run-seconds
+    are shared by ``jobs`` workers (at least 1)."""
+    by_env: dict[tuple[str, str], list[float]] = {}
+    by_label: dict[str, list[float]] = {}
+    for label, env, v in measured:
+        if math.isfinite(v) and v > 0:
+            by_env.setdefault((label, env), []).append(v)
+            by_label.setdefault(label, []).append(v)
+    seconds = 0.0
+    for left, label, env, own in runs:
+        if left <= 0:
+            continue
+        if own is not None and own > 0:
+            v = own
+        elif (label, env) in by_env:
+            v = statistics.median(by_env[label, env])
+        elif label in by_label:
+            v = statistics.median(by_label[label])
+        else:
+            v = fallback
+        if v <= 0:
+            return math.inf
+        seconds += left / v
+    return seconds / max(1, jobs)
 
 
 class Progress:

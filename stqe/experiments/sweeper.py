@@ -7,16 +7,17 @@ Its command line is :mod:`stqe.experiments.sweep`, which re-exports :class:`Swee
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any, Protocol
 
 from stqe.errors import StqeError
 from stqe.experiments.plan import RunState, plan_runs, sweep_status, todo_order
-from stqe.experiments.progress import RATE_MIN_S, RATE_WINDOW_S, Progress, _duration
+from stqe.experiments.progress import MoveRate, Progress, _duration, time_left_s
+from stqe.experiments.runs import run_timing
 from stqe.experiments.spec import SweepSpec
 from stqe.fsio import save_json
 from stqe.status import RunLock, read_status
@@ -81,7 +82,10 @@ class Sweep:
         self.jobs = 0
         self.started = ""
         self.outcome = "running"
-        self._samples: deque[tuple[float, int]] = deque()
+        self._total_rate = MoveRate()
+        self._run_rates: dict[int, MoveRate] = {}
+        self._own: dict[int, float | None] = {}  # speed of each running run
+        self._speeds: dict[int, float] = {}  # median steps/s of each finished run (train.csv)
 
     # ------------------------------------------------------------------------------ planning
     def plan(self) -> list[RunState]:
@@ -274,29 +278,21 @@ class Sweep:
         return c
 
     def rate(self) -> float | None:
-        """Env steps per second summed over the runs of this invocation.
-
-        The runs' status.json ``env_step`` moves in jumps of ``log_every`` steps (a jump every
-        ~50 s for a 1-thread STQE run), so the rate is taken between the moments the total
-        moved, over the last ``RATE_WINDOW_S``: polling instants would count 0, 1 or 2 jumps
-        per window and swing the rate. None until two moves ``RATE_MIN_S`` apart were seen; 0
-        once nothing moved for a whole window."""
+        """Env steps per second summed over the runs of this invocation (a
+        :class:`~stqe.experiments.progress.MoveRate` of their total): None until two moves
+        ``RATE_MIN_S`` apart were seen; 0 once nothing moved for a whole window."""
         now = self.progress.clock()
         done = sum(
             max(0, s.env_step - s.seen_step)
             for s in self.states
             if s.seen_step is not None and s.action != "skipped"
         )
-        if not self._samples or done != self._samples[-1][1]:
-            self._samples.append((now, done))
-        while len(self._samples) > 2 and now - self._samples[0][0] > RATE_WINDOW_S:
-            self._samples.popleft()
-        (t0, d0), (t1, d1) = self._samples[0], self._samples[-1]
-        if t1 - t0 < RATE_MIN_S:
-            return None
-        if now - t1 > RATE_WINDOW_S:
-            return 0.0  # stalled
-        return (d1 - d0) / (t1 - t0)
+        for i, s in enumerate(self.states):  # each running run's own speed, for time_left
+            if s.status == "running" and s.seen_step is not None and s.action != "skipped":
+                self._own[i] = self._run_rates.setdefault(i, MoveRate()).rate(now, s.env_step)
+            else:
+                self._own.pop(i, None)
+        return self._total_rate.rate(now, done)
 
     def _show(self) -> None:
         c = self.counts()
@@ -308,18 +304,31 @@ class Sweep:
         if rate is None:
             self.progress.show(text, "; measuring steps/s")
             return
-        left = self.steps_left()
-        eta = f", about {_duration(left / rate)} left" if rate > 0 and left > 0 else ""
+        left = self.time_left(rate) if rate > 0 else math.inf
+        eta = f", about {_duration(left)} left" if 0 < left < math.inf else ""
         self.progress.show(text, f"; {rate:.0f} steps/s{eta}")
 
-    def steps_left(self) -> int:
-        """Env steps still to run over the runs that are not finished or failed (the estimate
-        assumes the runs to come go at the current summed rate)."""
-        return sum(
-            max(0, int(s.config["run"]["steps"]) - s.env_step)
-            for s in self.states
-            if s.status not in ("finished", "failed") and s.action != "skipped"
-        )
+    def time_left(self, rate: float) -> float:
+        """Seconds until the unfinished runs are done (:func:`~stqe.experiments.progress.
+        time_left_s`) over their steps after the warm-up: a running run past its warm-up at
+        its own speed; the others at the median speed of the finished runs of their variant
+        (each train.csv read once), else at the summed ``rate`` shared by the running runs."""
+        n_running = sum(s.status == "running" for s in self.states)
+        todo, measured = [], []
+        for i, s in enumerate(self.states):
+            if s.status == "finished":
+                if i not in self._speeds:
+                    self._speeds[i] = run_timing(s.path / "train.csv")[1]
+                measured.append((s.spec.label, s.spec.env, self._speeds[i]))
+            elif s.status != "failed" and s.action != "skipped":
+                # the warm-up's steps take no updates, so many times faster: counted as free
+                # (the finished runs' speeds are medians after their warm-up, too)
+                warmup = int(s.config["run"]["warmup"])
+                left = max(0, int(s.config["run"]["steps"]) - max(s.env_step, warmup))
+                own = self._own.get(i) if s.env_step > warmup else None
+                todo.append((left, s.spec.label, s.spec.env, own))
+        jobs = min(self.jobs or n_running or 1, max(1, len(todo)))
+        return time_left_s(todo, measured, rate / max(1, n_running), jobs)
 
     def summary(self) -> dict[str, Any]:
         """The content of sweep.json."""
