@@ -27,7 +27,7 @@ from stqe.experiments.runner import run_one
 from stqe.experiments.spec import from_flags, load_toml, parse_seeds
 from stqe.experiments.sweep import Sweep, main
 from stqe.presets import make_config
-from stqe.status import read_status
+from stqe.status import RunLock, read_status, write_status
 
 TINY: dict[str, Any] = dict(
     critic_hidden=[16, 16],
@@ -186,7 +186,11 @@ def test_time_left_times_each_run_at_the_speed_of_its_variant() -> None:
 def test_time_left_of_a_sweep_reads_the_finished_runs_speed(tmp_path: Path) -> None:
     """After a cheap SAC run finished, the ensemble runs to come are timed at the ensemble's
     own finished speed, not at SAC's (the estimate once read 13 h for 127 h of runs)."""
-    sweep = Sweep(from_flags(["sac", "stqe"], ["Pendulum-v1"], "0-1", tmp_path / "sw"))
+    now = [0.0]
+    progress = Progress(io.StringIO(), clock=lambda: now[0])
+    sweep = Sweep(
+        from_flags(["sac", "stqe"], ["Pendulum-v1"], "0-1", tmp_path / "sw"), progress=progress
+    )
     sweep.plan()
     by = {(s.spec.algo, s.spec.seed): s for s in sweep.states}
     for algo, rate in (("sac", 40.0), ("stqe", 4.0)):
@@ -205,6 +209,23 @@ def test_time_left_of_a_sweep_reads_the_finished_runs_speed(tmp_path: Path) -> N
     assert sweep.time_left(40.0) == pytest.approx(want)
     sweep.jobs = 2
     assert sweep.time_left(40.0) == pytest.approx(want / 2)
+
+    # a running run past its warm-up, polled from its status.json, goes at its own speed
+    sweep.jobs = 1
+    run = by["stqe", 1]
+    steps, warmup = int(run.config["run"]["steps"]), int(run.config["run"]["warmup"])
+    run.path.mkdir(parents=True)
+    lock = RunLock(run.path)  # a live run holds its lock (else its status reads interrupted)
+    try:
+        index = sweep.states.index(run)
+        for t, step in ((0.0, warmup + 1000), (100.0, warmup + 1200)):  # 2 steps/s
+            now[0] = t
+            write_status(run.path, status="running", env_step=step, steps=steps)
+            sweep._poll([index])
+    finally:
+        lock.release()
+    sac_left = (steps - warmup) / speed["sac"]
+    assert sweep.time_left(40.0) == pytest.approx(sac_left + (steps - warmup - 1200) / 2.0)
 
 
 def test_flags_and_toml_give_the_same_runs(tmp_path: Path) -> None:

@@ -84,7 +84,7 @@ class Sweep:
         self.outcome = "running"
         self._total_rate = MoveRate()
         self._run_rates: dict[int, MoveRate] = {}
-        self._own: dict[int, float | None] = {}  # speed of each running run
+        self._own: dict[int, float | None] = {}  # each polled run's own speed (MoveRate)
         self._speeds: dict[int, float] = {}  # median steps/s of each finished run (train.csv)
 
     # ------------------------------------------------------------------------------ planning
@@ -242,6 +242,8 @@ class Sweep:
             if s.seen_step is None or step < s.seen_step:
                 s.seen_step = step
             s.env_step = step
+            speed = self._run_rates.setdefault(key, MoveRate())  # its own, for time_left
+            self._own[key] = speed.rate(self.progress.clock(), step)
         if changed:
             self._write()
 
@@ -287,11 +289,6 @@ class Sweep:
             for s in self.states
             if s.seen_step is not None and s.action != "skipped"
         )
-        for i, s in enumerate(self.states):  # each running run's own speed, for time_left
-            if s.status == "running" and s.seen_step is not None and s.action != "skipped":
-                self._own[i] = self._run_rates.setdefault(i, MoveRate()).rate(now, s.env_step)
-            else:
-                self._own.pop(i, None)
         return self._total_rate.rate(now, done)
 
     def _show(self) -> None:
