@@ -63,8 +63,8 @@ def time_left_s(
     (label, env, speed). A run is timed at its own speed, else at the median of the finished
     runs of its label on its env, else of its label on any env, else at ``fallback`` (the
     running runs' mean speed). Variants of one sweep differ ten-fold in cost (SAC at G = 1
-    beside an ensemble at G = 5), so one summed rate for all would be as wrong. The run-seconds
-    are shared by ``jobs`` workers (at least 1)."""
+    beside an ensemble at G = 5), and one summed rate for all runs is off by that factor while
+    a cheap run is running. The run-seconds are shared by ``jobs`` workers (at least 1)."""
     by_env: dict[tuple[str, str], list[float]] = {}
     by_label: dict[str, list[float]] = {}
     for label, env, v in measured:
