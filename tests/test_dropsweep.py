@@ -195,6 +195,44 @@ def test_the_best_single_fixed_k_over_envs(fams: list[dict[str, Any]]) -> None:
     assert "| stqe − aqe-k2 | +0.29 " in text
 
 
+def test_a_tie_for_the_best_single_fixed_k_is_named(tmp_path: Path) -> None:
+    """K0 and K5 mirror each other: K5 best on Hopper (normalised .95 1 1.05) and worst on
+    HalfCheetah (−.05 0 .05), K0 the other way round, so both have mean normalised .45 .50
+    .55 over the two envs. stqe: Hopper .90 .95 1.10, HalfCheetah .75 .85 .95, per seed
+    .825 .90 1.025, so stqe − K0 = stqe − K5 = .375 .40 .475 (mean .4167)."""
+    scores = {
+        "Hopper-v5": {"aqe-k0": [100, 110, 120], "aqe-k5": [300, 310, 320],
+                      "stqe": [290, 300, 330]},
+        "HalfCheetah-v5": {"aqe-k0": [500, 520, 540], "aqe-k5": [100, 120, 140],
+                           "stqe": [420, 460, 500]},
+    }  # fmt: skip
+    for env, by_label in scores.items():
+        for label, values in by_label.items():
+            for seed, v in enumerate(values):
+                _run(tmp_path, label, env, seed, v)
+    fams = dropsweep.drop_sweep(group_runs([load_run(p) for p in find_runs([tmp_path])]))
+    single = fams[0]["across"]["single"]
+    assert single["tied"] == ["aqe-k0", "aqe-k5"]
+    assert single["mean_normalized"] == pytest.approx(0.5)
+    for k in ("aqe-k0", "aqe-k5"):
+        diff = single["vs"][k]["stqe"]["diff"]["values"]
+        assert diff == pytest.approx([0.375, 0.40, 0.475])
+    text = "\n".join(dropsweep.markdown(fams))
+    assert (
+        "hindsight): aqe-k0 (K = 0) and aqe-k5 (K = 5), tied at mean normalised score 0.50 "
+        "(no one K is best). Each tuned variant minus each of them, paired on seeds"
+    ) in text
+    assert "| stqe − aqe-k0 | +0.42 " in text and "| stqe − aqe-k5 | +0.42 " in text
+    # stqe's mean normalised .9167: below the best K by .08 of the gap, above the worst by .92
+    assert "0.08 of the best-to-worst gap below the best K" in text
+    assert "and 0.92 of it above a wrongly chosen K." in text
+
+
+def test_a_tuned_variant_above_the_best_k_reads_above() -> None:
+    assert dropsweep._gap(0.53) == "0.53 of the best-to-worst gap above"
+    assert dropsweep._gap(-0.52, "of it ") == "0.52 of it below"
+
+
 def test_the_estimators_by_hand() -> None:
     x = [np.array([1.0, 2, 3]), np.array([0.0, 0.5, 4, 5])]
     assert float(stats.pooled_iqm(*x)) == pytest.approx(2.1)  # (.5 + 1 + 2 + 3 + 4)/5

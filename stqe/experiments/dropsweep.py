@@ -230,7 +230,12 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
 def _best_single(fam: dict[str, Any], variants: dict[str, Any]) -> dict[str, Any] | None:
     """The one fixed K a user would keep for every env, picked with hindsight: the highest
     mean normalised score over envs. Each tuned variant minus it, paired on seeds (per seed
-    the mean normalised score over envs). None when no fixed K has a mean normalised score."""
+    the mean normalised score over envs). None when no fixed K has a mean normalised score.
+
+    Several fixed K can share the top exactly: with two envs, a K that is best on one and
+    worst on the other scores 0.5, as does the K with the mirror image. ``tied`` then names
+    them all (in the family's order; ``label`` is the first) and ``vs`` pairs each tuned
+    variant with every one of them, so no tie is broken silently."""
     means = {
         f: variants[f]["mean_normalized"]["mean"]
         for f in fam["fixed"]
@@ -238,16 +243,24 @@ def _best_single(fam: dict[str, Any], variants: dict[str, Any]) -> dict[str, Any
     }
     if not means:
         return None
-    k = max(means, key=lambda f: means[f])
-    ref = variants[k]["mean_normalized_by_seed"]
-    return {
-        "label": k,
-        "mean_normalized": means[k],
-        "tuned": {
-            t: _paired(variants[t]["mean_normalized_by_seed"], ref, t, k)
+    top = max(means.values())
+    tied = [f for f in means if math.isclose(means[f], top, rel_tol=1e-9, abs_tol=1e-12)]
+    vs = {
+        k: {
+            t: _paired(
+                variants[t]["mean_normalized_by_seed"], variants[k]["mean_normalized_by_seed"], t, k
+            )
             for t in fam["tuned"]
             if t in variants
-        },
+        }
+        for k in tied
+    }
+    return {
+        "label": tied[0],
+        "mean_normalized": means[tied[0]],
+        "tied": tied,
+        "tuned": vs[tied[0]],
+        "vs": vs,
     }
 
 
@@ -448,14 +461,19 @@ def _across_markdown(fam: dict[str, Any]) -> list[str]:
         if v is None or v["mean_normalized"]["n"] == 0:
             continue
         m = v["mean_normalized"]
+        to_best, to_worst = m["mean"] - 1, m["mean"]
         lines += [
             f"In one line: {t} scores {m['mean']:.2f} {_ci(m, '.2f')} on the scale where the "
-            f"per-env best fixed K is 1 and the worst 0: {1 - m['mean']:.2f} of the best-to-"
-            f"worst gap below the best K chosen with hindsight, and {m['mean']:.2f} of it above "
-            "a wrongly chosen K.",
+            f"per-env best fixed K is 1 and the worst 0: {_gap(to_best)} the best K chosen "
+            f"with hindsight, and {_gap(to_worst, 'of it ')} a wrongly chosen K.",
             "",
         ]
     return lines
+
+
+def _gap(x: float, of: str = "of the best-to-worst gap ") -> str:
+    """``x`` gaps as words with its side: "0.24 of the best-to-worst gap above"."""
+    return f"{abs(x):.2f} {of}{'above' if x >= 0 else 'below'}"
 
 
 def _single_markdown(fam: dict[str, Any]) -> list[str]:
@@ -464,20 +482,30 @@ def _single_markdown(fam: dict[str, Any]) -> list[str]:
     single = fam["across"].get("single")
     if single is None or len(fam["across"]["envs"]) < 2:
         return []
+    tied = single.get("tied", [single["label"]])
+    if len(tied) > 1:
+        which = (
+            f"{', '.join(_k(fam, k) for k in tied[:-1])} and {_k(fam, tied[-1])}, tied at mean "
+            f"normalised score {single['mean_normalized']:.2f} (no one K is best)"
+        )
+    else:
+        which = f"{_k(fam, tied[0])}, mean normalised score {single['mean_normalized']:.2f}"
     head = (
-        f"Best single fixed K over these envs (one K kept for every env, chosen with "
-        f"hindsight): {_k(fam, single['label'])}, mean normalised score "
-        f"{single['mean_normalized']:.2f}."
+        "Best single fixed K over these envs (one K kept for every env, chosen with "
+        f"hindsight): {which}."
     )
+    vs = single.get("vs", {single["label"]: single["tuned"]})
     rows = [
-        [f"{t} − {single['label']}", *_pair_cells(p, 2)]
-        for t, p in single["tuned"].items()
+        [f"{t} − {k}", *_pair_cells(p, 2)]
+        for k, by_tuned in vs.items()
+        for t, p in by_tuned.items()
         if p["seeds"]
     ]
     if not rows:
         return [head, ""]
     return [
-        f"{head} Each tuned variant minus it, paired on seeds (normalised units):",
+        f"{head} Each tuned variant minus {'each of them' if len(tied) > 1 else 'it'}, "
+        "paired on seeds (normalised units):",
         "",
         *_table(["difference", "mean [95 % CI], n seeds", "tuned ahead", "verdict"], rows),
     ]
