@@ -186,7 +186,7 @@ def test_the_best_single_fixed_k_over_envs(fams: list[dict[str, Any]]) -> None:
     single = fams[0]["across"]["single"]
     assert single["label"] == "aqe-k2"
     assert single["mean_normalized"] == pytest.approx(0.625)
-    p = single["tuned"]["stqe"]
+    p = single["vs"]["aqe-k2"]["stqe"]
     assert p["diff"]["values"] == pytest.approx([0.25, 0.275, 0.35])
     assert p["t_test_p"] == pytest.approx(0.0104, abs=5e-4)
     assert p["verdict"] == "stqe better"

@@ -234,8 +234,8 @@ def _best_single(fam: dict[str, Any], variants: dict[str, Any]) -> dict[str, Any
 
     Several fixed K can share the top exactly: with two envs, a K that is best on one and
     worst on the other scores 0.5, as does the K with the mirror image. ``tied`` then names
-    them all (in the family's order; ``label`` is the first) and ``vs`` pairs each tuned
-    variant with every one of them, so no tie is broken silently."""
+    them all (in the family's order; ``label`` is the first) and ``vs[k][t]`` pairs each
+    tuned variant ``t`` with every one of them, so no tie is broken silently."""
     means = {
         f: variants[f]["mean_normalized"]["mean"]
         for f in fam["fixed"]
@@ -255,13 +255,7 @@ def _best_single(fam: dict[str, Any], variants: dict[str, Any]) -> dict[str, Any
         }
         for k in tied
     }
-    return {
-        "label": tied[0],
-        "mean_normalized": means[tied[0]],
-        "tied": tied,
-        "tuned": vs[tied[0]],
-        "vs": vs,
-    }
+    return {"label": tied[0], "mean_normalized": means[tied[0]], "tied": tied, "vs": vs}
 
 
 def drop_sweep(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]]:
@@ -482,7 +476,7 @@ def _single_markdown(fam: dict[str, Any]) -> list[str]:
     single = fam["across"].get("single")
     if single is None or len(fam["across"]["envs"]) < 2:
         return []
-    tied = single.get("tied", [single["label"]])
+    tied = single["tied"]
     if len(tied) > 1:
         which = (
             f"{', '.join(_k(fam, k) for k in tied[:-1])} and {_k(fam, tied[-1])}, tied at mean "
@@ -494,10 +488,9 @@ def _single_markdown(fam: dict[str, Any]) -> list[str]:
         "Best single fixed K over these envs (one K kept for every env, chosen with "
         f"hindsight): {which}."
     )
-    vs = single.get("vs", {single["label"]: single["tuned"]})
     rows = [
         [f"{t} − {k}", *_pair_cells(p, 2)]
-        for k, by_tuned in vs.items()
+        for k, by_tuned in single["vs"].items()
         for t, p in by_tuned.items()
         if p["seeds"]
     ]
