@@ -158,6 +158,34 @@ def test_an_undecided_comparison_is_named(tmp_path: Path) -> None:
     ) in text
 
 
+def test_fixed_k_with_unequal_seeds_are_ranked_on_the_seeds_they_share(tmp_path: Path) -> None:
+    """A sweep under way: aqe-k0 has seeds 0, 1 (200, −100: own mean 50, the lowest), aqe-k2
+    and aqe-k5 seed 0 only (150, 100). On the shared seed 0 the best is K0 (200) and the worst
+    K5 (100), gap 100, not K2 best and K0 worst as the own means (150, 100, 50) would have it.
+    stqe 175, 50 normalises to .75, −.5; aqe-k0 to 1, −2 (mean −.5)."""
+    for label, values in (("aqe-k0", [200, -100]), ("aqe-k2", [150]), ("aqe-k5", [100]),
+                          ("stqe", [175, 50])):  # fmt: skip
+        for seed, v in enumerate(values):
+            _run(tmp_path, label, "Hopper-v5", seed, v)
+    fams = dropsweep.drop_sweep(group_runs([load_run(p) for p in find_runs([tmp_path])]))
+    hop = fams[0]["envs"]["Hopper-v5"]
+    assert (hop["best"], hop["worst"], hop["gap"]) == ("aqe-k0", "aqe-k5", pytest.approx(100))
+    assert (hop["choice_seeds"], hop["uneven"]) == ([0], True)
+    assert hop["variants"]["aqe-k0"]["score"]["mean"] == pytest.approx(50)
+    assert hop["variants"]["stqe"]["normalized"]["values"] == pytest.approx([0.75, -0.5])
+    assert hop["variants"]["aqe-k0"]["normalized"]["mean"] == pytest.approx(-0.5)
+    assert hop["tuned"]["stqe"]["vs_best"]["diff"]["values"] == pytest.approx([-25, 150])
+    assert hop["tuned"]["stqe"]["vs_worst"]["diff"]["values"] == pytest.approx([75])
+    text = "\n".join(dropsweep.markdown(fams))
+    assert "chosen on the seeds every fixed K has finished: Hopper-v5 on seed 0." in text
+    assert "| Hopper-v5 | aqe-k0 (K = 0) **best K** |" in text
+
+
+def test_a_balanced_grid_says_nothing_of_unequal_seeds(fams: list[dict[str, Any]]) -> None:
+    assert fams[0]["envs"]["Hopper-v5"]["uneven"] is False
+    assert "different finished seeds" not in "\n".join(dropsweep.markdown(fams))
+
+
 def test_across_envs_normalised_scores_iqm_and_improvement(fams: list[dict[str, Any]]) -> None:
     a = fams[0]["across"]
     assert a["best_by_env"] == {"HalfCheetah-v5": "aqe-k0", "Hopper-v5": "aqe-k5"}

@@ -10,7 +10,9 @@ variants and one tuned variant the report adds (docs/report.md, "Fixed K against
 * per env: each variant's score — the mean over a run's evaluations (the area under its
   learning curve per evaluation) — over seeds; the best and the worst fixed K (highest and
   lowest mean score); each tuned variant minus the best and minus the worst fixed K, paired on
-  seeds, with the verdict rule of ``--pair`` (stqe/experiments/pairs.py);
+  seeds, with the verdict rule of ``--pair`` (stqe/experiments/pairs.py). While a sweep is
+  under way the fixed K can have different finished seeds: the best and the worst (and the
+  normalisation below) are then chosen on the seeds every fixed K has finished;
 * across envs: whether the best fixed K differs between envs (the premise of the question);
   each variant's normalised score — per env ``(x − worst) / (best − worst)`` with best and
   worst the fixed-K means, so the best fixed K scores 1 and the worst 0 — as the mean over envs
@@ -162,11 +164,19 @@ def env_table(
     out: dict[str, Any] = {"variants": variants, "missing_fixed": missing}
     if missing:
         return out
-    means = {k: variants[k]["score"]["mean"] for k in fam["fixed"]}
+    # Choose on the seeds every fixed K has finished, so that a K with an extra (lucky or
+    # unlucky) seed is not ranked against one seed of another while a sweep is under way.
+    common = set.intersection(*(set(per[k]) for k in fam["fixed"]))
+    if common:
+        means = {k: float(np.mean([per[k][s] for s in common])) for k in fam["fixed"]}
+    else:  # no seed shared by every fixed K: each K's own finished seeds
+        means = {k: variants[k]["score"]["mean"] for k in fam["fixed"]}
     best = max(means, key=lambda k: means[k])
     worst = min(means, key=lambda k: means[k])
     lo, hi = means[worst], means[best]
     out.update(best=best, worst=worst, best_mean=hi, worst_mean=lo, gap=hi - lo)
+    out["choice_seeds"] = sorted(common, key=str)
+    out["uneven"] = any(set(per[k]) != common for k in fam["fixed"])
     for label in labels:
         norm = {s: float(stats.min_max_normalize(v, lo, hi)) for s, v in per[label].items()}
         variants[label]["normalized"] = stats.summarize(list(norm.values())).to_dict()
@@ -313,6 +323,30 @@ def _not_started(fam: dict[str, Any], planned: Sequence[dict[str, Any]]) -> list
     ]
 
 
+def _uneven(fam: dict[str, Any]) -> list[str]:
+    """A line naming the envs whose fixed K have different finished seeds, and the seeds
+    the best and the worst fixed K (and the normalisation) were chosen on there."""
+    parts = []
+    for env, t in fam["envs"].items():
+        if not t.get("uneven"):
+            continue
+        seeds = t["choice_seeds"]
+        if seeds:
+            word = "seed" if len(seeds) == 1 else "seeds"
+            parts.append(f"{env} on {word} {', '.join(map(str, seeds))}")
+        else:
+            parts.append(f"{env} on each fixed K's own seeds (none is shared by all)")
+    if not parts:
+        return []
+    return [
+        "The fixed K have different finished seeds, so the best and the worst fixed K and the "
+        f"normalisation are chosen on the seeds every fixed K has finished: {'; '.join(parts)}. "
+        "The score column averages each variant's own finished seeds, so a fixed K's mean "
+        "normalised score there need not be 1 or 0.",
+        "",
+    ]
+
+
 def markdown(families: list[dict[str, Any]], planned: Sequence[dict[str, Any]] = ()) -> list[str]:
     """report.md's section "Fixed K against tuned K" (nothing without a drop family);
     ``planned``: the runs a sweep plans without results yet (runs.planned_runs)."""
@@ -331,6 +365,7 @@ def markdown(families: list[dict[str, Any]], planned: Sequence[dict[str, Any]] =
             "least 3 pairs).",
             "",
             *_not_started(fam, planned),
+            *_uneven(fam),
         ]
         rows = []
         for env, t in fam["envs"].items():
