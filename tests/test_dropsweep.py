@@ -181,6 +181,20 @@ def test_fixed_k_with_unequal_seeds_are_ranked_on_the_seeds_they_share(tmp_path:
     assert "| Hopper-v5 | aqe-k0 (K = 0) **best K** |" in text
 
 
+def test_fixed_k_sharing_no_seed_fall_back_to_their_own_seeds(tmp_path: Path) -> None:
+    """aqe-k0 seed 1 only (300), aqe-k2 seed 0 only (100): no seed is shared, so each K's own
+    mean ranks them (best K0, worst K2, gap 200) and the line says so."""
+    for label, seed, v in (("aqe-k0", 1, 300), ("aqe-k2", 0, 100), ("stqe", 0, 200)):
+        _run(tmp_path, label, "Hopper-v5", seed, v)
+    fams = dropsweep.drop_sweep(group_runs([load_run(p) for p in find_runs([tmp_path])]))
+    hop = fams[0]["envs"]["Hopper-v5"]
+    assert (hop["best"], hop["worst"], hop["gap"]) == ("aqe-k0", "aqe-k2", pytest.approx(200))
+    assert (hop["choice_seeds"], hop["uneven"]) == ([], True)
+    assert "Hopper-v5 on each fixed K's own seeds (none is shared by all)" in "\n".join(
+        dropsweep.markdown(fams)
+    )
+
+
 def test_a_balanced_grid_says_nothing_of_unequal_seeds(fams: list[dict[str, Any]]) -> None:
     assert fams[0]["envs"]["Hopper-v5"]["uneven"] is False
     assert "different finished seeds" not in "\n".join(dropsweep.markdown(fams))
