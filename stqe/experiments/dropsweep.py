@@ -108,9 +108,14 @@ def find_families(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, An
     return out
 
 
+def _shared_seeds(*by_seed: dict[Any, Any]) -> list[Any]:
+    """The seeds that every one of ``by_seed`` (seed -> value) has, sorted."""
+    return sorted(set.intersection(*(set(d) for d in by_seed)), key=str)
+
+
 def _paired(a: dict[Any, float], b: dict[Any, float], la: str, lb: str) -> dict[str, Any]:
     """A − B over the seeds both have: summary, t-test p, how often A is ahead, verdict."""
-    seeds = sorted(set(a) & set(b), key=str)
+    seeds = _shared_seeds(a, b)
     diffs = [a[s] - b[s] for s in seeds]
     s = stats.summarize(diffs)
     t_p = stats.t_test_p(diffs)
@@ -166,17 +171,15 @@ def env_table(
         return out
     # Choose on the seeds every fixed K has finished, so that a K with an extra (lucky or
     # unlucky) seed is not ranked against one seed of another while a sweep is under way.
-    common = set.intersection(*(set(per[k]) for k in fam["fixed"]))
-    if common:
-        means = {k: float(np.mean([per[k][s] for s in common])) for k in fam["fixed"]}
-    else:  # no seed shared by every fixed K: each K's own finished seeds
-        means = {k: variants[k]["score"]["mean"] for k in fam["fixed"]}
+    # With no seed shared by every fixed K, each K's own finished seeds.
+    common = _shared_seeds(*(per[k] for k in fam["fixed"]))
+    means = {k: float(np.mean([per[k][s] for s in common or per[k]])) for k in fam["fixed"]}
     best = max(means, key=lambda k: means[k])
     worst = min(means, key=lambda k: means[k])
     lo, hi = means[worst], means[best]
     out.update(best=best, worst=worst, best_mean=hi, worst_mean=lo, gap=hi - lo)
-    out["choice_seeds"] = sorted(common, key=str)
-    out["uneven"] = any(set(per[k]) != common for k in fam["fixed"])
+    out["choice_seeds"] = common
+    out["uneven"] = any(len(per[k]) > len(common) for k in fam["fixed"])
     for label in labels:
         norm = {s: float(stats.min_max_normalize(v, lo, hi)) for s, v in per[label].items()}
         variants[label]["normalized"] = stats.summarize(list(norm.values())).to_dict()
@@ -212,7 +215,7 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
         norm = [full[e]["variants"][label].get("normalized_seeds", {}) for e in full]
         if not all(norm):
             continue
-        common = sorted(set.intersection(*(set(n) for n in norm)), key=str)
+        common = _shared_seeds(*norm)
         per_seed = [float(np.mean([n[s] for n in norm])) for s in common]
         point, lo, hi = stats.stratified_interval(
             [list(n.values()) for n in norm], stats.pooled_iqm
