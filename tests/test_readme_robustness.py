@@ -1,0 +1,126 @@
+"""README's robustness tables ("Does STQE replace tuning K?") are the committed runs' numbers.
+
+Each row of a per-run table is checked against its run directory's eval.csv: the evaluation
+returns, the final return, the score (the mean over evaluations), the per-seed normalised score
+(that seed's best fixed K = 1, worst = 0) and the bias probe at the last evaluation. Every
+finished run of the study must have its row, so a run committed without one fails here.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+from pathlib import Path
+
+import pytest
+
+from stqe.experiments.spec_toml import read_toml
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = read_toml(ROOT / "experiments/robustness.toml")
+RUNS = [ROOT / STUDY["out"], *(ROOT / r for r in STUDY.get("reuse", []))]
+HEADER = ["seed", "evaluations at 5k, 10k, …, 50k", "final", "score", "normalised", "probe"]
+SECTION = "### Does STQE replace tuning K?"
+
+
+def _num(x: float, fmt: str) -> str:
+    """A figure as the README writes it: a typographic minus, e.g. ``−0.011``."""
+    return format(x, fmt).replace("-", "−")
+
+
+def _section() -> str:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    start = text.index(SECTION) + len(SECTION)
+    end = text.find("\n### ", start)
+    return text[start : end if end >= 0 else len(text)]
+
+
+def _rows() -> list[tuple[str, str, list[str]]]:
+    """(env, label, cells after the first) of every per-run table row in the section."""
+    rows, env = [], None
+    for line in _section().splitlines():
+        cells = (
+            [c.strip() for c in line.strip().strip("|").split("|")] if line.startswith("|") else []
+        )
+        if not cells:
+            env = None
+        elif cells[1:] == HEADER and re.fullmatch(r"[A-Za-z0-9]+-v\d+", cells[0]):
+            env = cells[0]
+        elif env and not set(cells[0]) <= set("-: "):
+            label = re.match(r"`([^`]+)`", cells[0])
+            assert label, f"README {env} row without a `label`: {line}"
+            rows.append((env, label.group(1), cells[1:]))
+    return rows
+
+
+def _run(label: str, env: str, seed: int) -> Path | None:
+    for root in RUNS:
+        d = root / label / env / f"s{seed}"
+        if (d / "eval.csv").exists():
+            return d
+    return None
+
+
+def _finished(d: Path | None) -> bool:
+    return d is not None and '"status": "finished"' in (d / "status.json").read_text()
+
+
+def _returns(d: Path) -> list[dict[str, str]]:
+    with (d / "eval.csv").open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _score(d: Path) -> float:
+    rows = _returns(d)
+    return sum(float(r["return_mean"]) for r in rows) / len(rows)
+
+
+def _section_of(label: str) -> dict:
+    return STUDY.get("variants", {}).get(label) or STUDY.get("algos", {}).get(label, {})
+
+
+FIXED = sorted(k for k, v in STUDY.get("variants", {}).items() if v.get("algo") == "aqe")
+ROWS = _rows()
+
+
+def test_the_tables_are_found() -> None:
+    envs = {env for env, _, _ in ROWS}
+    assert {"Hopper-v5", "HalfCheetah-v5"} <= envs and len(ROWS) >= 10
+    assert FIXED == ["aqe-k0", "aqe-k2", "aqe-k5"]
+
+
+@pytest.mark.parametrize(
+    ("env", "label", "cells"), ROWS, ids=[f"{e}-{lb}-s{c[0]}" for e, lb, c in ROWS]
+)
+def test_a_row_is_its_runs_numbers(env: str, label: str, cells: list[str]) -> None:
+    seed = int(cells[0])
+    d = _run(label, env, seed)
+    assert _finished(d), f"README lists {label} {env} s{seed}, which is not a finished run"
+    rows = _returns(d)
+    returns = [float(r["return_mean"]) for r in rows]
+    assert cells[1] == " ".join(_num(x, ".0f") for x in returns)
+    assert cells[2] == _num(returns[-1], ".1f")
+    assert cells[3] == _num(_score(d), ".1f")
+    assert cells[5] == _num(float(rows[-1]["bias_mean"]), "+.3f")
+    fixed = {k: _run(k, env, seed) for k in FIXED}
+    same_g = _section_of(label).get("utd") == _section_of(FIXED[0]).get("utd")
+    if not cells[4]:
+        assert not same_g or not all(map(_finished, fixed.values())), (
+            f"{label} {env} s{seed}: every fixed K of this seed is finished, fill in the score"
+        )
+        return
+    by_k = {k: _score(v) for k, v in fixed.items()}
+    best, worst = max(by_k.values()), min(by_k.values())
+    assert cells[4] == _num((_score(d) - worst) / (best - worst), ".2f")
+
+
+def test_every_finished_run_of_the_study_has_its_row() -> None:
+    listed = {(env, label, int(c[0])) for env, label, c in ROWS}
+    out = ROOT / STUDY["out"]
+    finished = {
+        (s.parent.parent.name, s.parent.parent.parent.name, int(s.parent.name[1:]))
+        for s in out.glob("*/*/s*/status.json")
+        if _finished(s.parent)
+    }
+    assert finished, "no finished run of the study found"
+    assert finished <= listed, f"finished runs missing from README: {sorted(finished - listed)}"
