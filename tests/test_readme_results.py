@@ -1,9 +1,11 @@
-"""README's robustness tables ("Does STQE replace tuning K?") are the committed runs' numbers.
+"""README's result tables are the committed runs' and reports' numbers.
 
+The robustness tables ("Does STQE replace tuning K?"):
 Each row of a per-run table is checked against its run directory's eval.csv: the evaluation
 returns, the final return, the score (the mean over evaluations), the per-seed normalised score
 (that seed's best fixed K = 1, worst = 0) and the bias probe at the last evaluation. Every
 finished run of the study must have its row, so a run committed without one fails here.
+The seed study's Table 1 is checked cell by cell against its report's stage table.
 """
 
 from __future__ import annotations
@@ -28,9 +30,10 @@ def _num(x: float, fmt: str) -> str:
     return format(x, fmt).replace("-", "−")
 
 
-def _section() -> str:
+def _section_text(heading: str) -> str:
+    """README's text under ``heading``, to the next heading of its level."""
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    start = text.index(SECTION) + len(SECTION)
+    start = text.index(heading) + len(heading)
     end = text.find("\n### ", start)
     return text[start : end if end >= 0 else len(text)]
 
@@ -38,7 +41,7 @@ def _section() -> str:
 def _rows() -> list[tuple[str, str, list[str]]]:
     """(env, label, cells after the first) of every per-run table row in the section."""
     rows, env = [], None
-    for line in _section().splitlines():
+    for line in _section_text(SECTION).splitlines():
         cells = (
             [c.strip() for c in line.strip().strip("|").split("|")] if line.startswith("|") else []
         )
@@ -124,3 +127,30 @@ def test_every_finished_run_of_the_study_has_its_row() -> None:
     }
     assert finished, "no finished run of the study found"
     assert finished <= listed, f"finished runs missing from README: {sorted(finished - listed)}"
+
+
+SEED_STUDY = ROOT / "benchmarks/results/seed_study/report.md"
+
+
+def _table(text: str, header: str) -> dict[str, list[str]]:
+    """The rows (first cell -> the other cells) of the markdown table under ``header``."""
+    lines = text[text.index(header) :].splitlines()[2:]
+    rows = {}
+    for line in lines:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        rows[cells[0]] = cells[1:]
+    return rows
+
+
+def test_the_seed_study_table_is_its_reports_stage_table() -> None:
+    """README's Table 1 cells ("m [lo, hi] (n=k)") are the report's ("m [lo, hi], IQM x, n=k")."""
+    readme = _table(_section_text("### The seed study (Table 1)"), "| stage | SAC | REDQ |")
+    report = _table(SEED_STUDY.read_text(encoding="utf-8"), "| stage | sac | redq | aqe | stqe |")
+    assert len(readme) == 7 and readme.keys() <= report.keys()
+    for stage, cells in readme.items():
+        for mine, theirs in zip(cells, report[stage][: len(cells)], strict=True):
+            m = re.fullmatch(r"(\S+ \[\S+, \S+\]), IQM \S+, (n=\d+)", theirs)
+            assert m, theirs
+            assert mine.replace("−", "-") == f"{m.group(1)} ({m.group(2)})", stage
