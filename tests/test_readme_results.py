@@ -11,6 +11,7 @@ The seed study's Table 1 is checked cell by cell against its report's stage tabl
 from __future__ import annotations
 
 import csv
+import json
 import re
 from pathlib import Path
 
@@ -65,7 +66,9 @@ def _run(label: str, env: str, seed: int) -> Path | None:
 
 
 def _finished(d: Path | None) -> bool:
-    return d is not None and '"status": "finished"' in (d / "status.json").read_text()
+    if d is None or not (d / "status.json").exists():
+        return False
+    return json.loads((d / "status.json").read_text())["status"] == "finished"
 
 
 def _returns(d: Path) -> list[dict[str, str]]:
