@@ -140,7 +140,9 @@ def test_the_t_interval_and_undecided_by_hand(fams: list[dict[str, Any]]) -> Non
 def test_an_undecided_comparison_is_named(tmp_path: Path) -> None:
     """aqe-k0 0, 0, 0 and aqe-k2 100, 100, 100 (gap 100); stqe 0, 100, 50. Against the best:
     −100, 0, −50, mean −50, sd 50, interval −50 ± 4.3027 · 50/√3 = [−174.2, +74.2], which
-    holds 0 and −50: undecided; against the worst the mirror image, [−74.2, +174.2]."""
+    holds 0 and −50: undecided; against the worst the mirror image, [−74.2, +174.2].
+    Seeds to decide: the interval's width 2 · t_{n−1} · 50/√n must be below gap/2 = 50, so
+    t_{n−1}/√n < 0.5: n = 17 gives 2.1199/4.1231 = 0.514, n = 18 gives 2.1098/4.2426 = 0.497."""
     for label, values in (("aqe-k0", [0, 0, 0]), ("aqe-k2", [100, 100, 100]),
                           ("stqe", [0, 100, 50])):  # fmt: skip
         for seed, v in enumerate(values):
@@ -150,12 +152,26 @@ def test_an_undecided_comparison_is_named(tmp_path: Path) -> None:
     assert d["vs_best"]["t_interval"] == pytest.approx([-174.2, 74.2], abs=0.05)
     assert d["vs_worst"]["t_interval"] == pytest.approx([-74.2, 174.2], abs=0.05)
     assert d["vs_best"]["undecided"] is d["vs_worst"]["undecided"] is True
+    assert d["vs_best"]["seeds_to_decide"] == d["vs_worst"]["seeds_to_decide"] == 18
     text = "\n".join(dropsweep.markdown(fams))
     assert "| [-174.2, +74.2] undecided |" in text
     assert (
-        "Undecided, so more seeds would decide: Hopper-v5 (stqe − aqe-k2); "
-        "Hopper-v5 (stqe − aqe-k0)"
+        "Undecided, so more seeds could decide: Hopper-v5 (stqe − aqe-k2; 18 seeds), "
+        "Hopper-v5 (stqe − aqe-k0; 18 seeds)"
     ) in text
+
+
+def test_seeds_for_width_by_hand() -> None:
+    """2 · t_{n−1} · sd/√n against a width, sd 1, from a t table (0.975 quantiles 12.706,
+    4.303, 3.182 at 1, 2, 3 degrees of freedom): n = 2 gives 17.97, n = 3 4.969, n = 4 3.182.
+    So a width of 18 takes 2 seeds, 17.9 and 5 take 3, 3.2 takes 4. At sd 297 and width 90.8
+    (README's Hopper-v5 figures) about 170: the normal approximation (2 · 1.96 · 297/90.8)²
+    is 164.4, and t_{n−1} > 1.96 adds a few."""
+    assert [stats.seeds_for_width(1.0, w) for w in (18, 17.9, 5, 3.2)] == [2, 3, 3, 4]
+    assert 165 <= stats.seeds_for_width(297.0, 90.8) <= 175
+    assert stats.seeds_for_width(0.0, 1.0) == 2
+    assert stats.seeds_for_width(float("nan"), 1.0) is None
+    assert stats.seeds_for_width(1.0, 0.0) is None
 
 
 def test_fixed_k_with_unequal_seeds_are_ranked_on_the_seeds_they_share(tmp_path: Path) -> None:

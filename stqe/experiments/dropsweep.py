@@ -194,7 +194,20 @@ def env_table(
     for d in out["tuned"].values():
         d["vs_best"]["undecided"] = undecided(d["vs_best"], -(hi - lo) / 2)
         d["vs_worst"]["undecided"] = undecided(d["vs_worst"], (hi - lo) / 2)
+        for p in (d["vs_best"], d["vs_worst"]):
+            p["seeds_to_decide"] = seeds_to_decide(p, hi - lo)
     return out
+
+
+def seeds_to_decide(p: dict[str, Any], gap: float) -> int | None:
+    """How many paired seeds make a comparison's t interval, at the SD its differences have
+    now, narrower than ``gap`` / 2, the distance from 0 to the best-worst midpoint, so that it
+    can no longer hold both (:func:`undecided` is then False whatever the mean). A projection
+    from the seeds at hand; None with fewer than 2 pairs or no gap."""
+    diffs = p["diff"]["values"]
+    if len(diffs) < 2:
+        return None
+    return stats.seeds_for_width(float(np.std(diffs, ddof=1)), gap / 2)
 
 
 def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -401,7 +414,9 @@ def markdown(families: list[dict[str, Any]], planned: Sequence[dict[str, Any]] =
                     other = t["best" if which == "vs_best" else "worst"]
                     p = d[which]
                     rows.append([env, f"{tl} − {other}", *_pair_cells(p), _t_cell(p)])
-                    judged.append((f"{env} ({tl} − {other})", p["undecided"]))
+                    n = p["seeds_to_decide"]
+                    need = f"; {n} seeds" if n is not None else ""
+                    judged.append((f"{env} ({tl} − {other}{need})", p["undecided"]))
         head = ["env", "difference", "mean [95 % CI], n", "tuned ahead", "verdict", "t interval"]
         lines += [
             "Tuned against the best and the worst fixed K, paired on seeds (score units; the "
@@ -440,11 +455,16 @@ def _more_seeds(judged: Sequence[tuple[str, bool | None]]) -> list[str]:
         "and the worst fixed K, so the seeds cannot tell whether the tuned variant is nearer "
         "the best K or the worst"
     )
+    need = (
+        "; n seeds: at the present SD of the paired differences, the t interval is narrower "
+        "than the distance from 0 to that midpoint from n paired seeds on, so it can no longer "
+        "hold both (a projection from the seeds at hand)"
+    )
     if all(u is None for _, u in judged):
         return ["No comparison has 2 or more paired seeds yet, so none is decided.", ""]
     if not open_:
         return [f"No comparison with 2 or more seeds is undecided ({rule}).", ""]
-    return [f"Undecided, so more seeds would decide: {'; '.join(open_)} ({rule}).", ""]
+    return [f"Undecided, so more seeds could decide: {', '.join(open_)} ({rule}{need}).", ""]
 
 
 def _across_markdown(fam: dict[str, Any]) -> list[str]:

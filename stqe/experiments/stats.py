@@ -152,6 +152,21 @@ def t_interval(diffs: Sequence[float], confidence: float = CONFIDENCE) -> tuple[
     return float(x.mean()) - half, float(x.mean()) + half
 
 
+def seeds_for_width(sd: float, width: float, confidence: float = CONFIDENCE) -> int | None:
+    """The fewest pairs n >= 2 whose :func:`t_interval`, at a differences' SD ``sd``, is
+    narrower than ``width`` in all: 2 · t_{n−1} · sd / √n < width. A projection (the SD
+    measured on few seeds is itself uncertain); None where ``sd`` or ``width`` is not finite
+    and positive (2 where ``sd`` is 0). The search starts at the normal approximation
+    (2 · z · sd / width)², which no answer is below since t_{n−1} > z."""
+    if not (math.isfinite(sd) and math.isfinite(width)) or sd < 0 or width <= 0:
+        return None
+    q = 0.5 + confidence / 2
+    n = max(2, math.floor((2 * float(_st().norm.ppf(q)) * sd / width) ** 2))
+    while 2 * float(_st().t.ppf(q, n - 1)) * sd / math.sqrt(n) >= width:
+        n += 1
+    return n
+
+
 # ------------------------------------------------------------------------------ stage binning
 def stage_index(step: float, width: int) -> int:
     """Stage of an evaluation at env step ``step``: i with i·W < step <= (i+1)·W (-1 if <= 0).
