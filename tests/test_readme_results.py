@@ -115,6 +115,7 @@ def test_a_row_is_its_runs_numbers(env: str, label: str, cells: list[str]) -> No
             f"{label} {env} s{seed}: every fixed K of this seed is finished, fill in the score"
         )
         return
+    assert all(map(_finished, fixed.values())), f"{label} {env} s{seed}: a fixed K is unfinished"
     by_k = {k: _score(v) for k, v in fixed.items()}
     best, worst = max(by_k.values()), min(by_k.values())
     assert cells[4] == _num((_score(d) - worst) / (best - worst), ".2f")
