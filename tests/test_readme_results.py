@@ -39,13 +39,16 @@ def _section_text(heading: str) -> str:
     return text[start : end if end >= 0 else len(text)]
 
 
+def _cells(line: str) -> list[str]:
+    """The cells of one markdown table row."""
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
 def _rows() -> list[tuple[str, str, list[str]]]:
     """(env, label, cells after the first) of every per-run table row in the section."""
     rows, env = [], None
     for line in _section_text(SECTION).splitlines():
-        cells = (
-            [c.strip() for c in line.strip().strip("|").split("|")] if line.startswith("|") else []
-        )
+        cells = _cells(line) if line.startswith("|") else []
         if not cells:
             env = None
         elif cells[1:] == HEADER and re.fullmatch(r"[A-Za-z0-9]+-v\d+", cells[0]):
@@ -104,9 +107,10 @@ def test_a_row_is_its_runs_numbers(env: str, label: str, cells: list[str]) -> No
     assert _finished(d), f"README lists {label} {env} s{seed}, which is not a finished run"
     rows = _returns(d)
     returns = [float(r["return_mean"]) for r in rows]
+    score = _score(d)
     assert cells[1] == " ".join(_num(x, ".0f") for x in returns)
     assert cells[2] == _num(returns[-1], ".1f")
-    assert cells[3] == _num(_score(d), ".1f")
+    assert cells[3] == _num(score, ".1f")
     assert cells[5] == _num(float(rows[-1]["bias_mean"]), "+.3f")
     fixed = {k: _run(k, env, seed) for k in FIXED}
     same_g = _section_of(label).get("utd") == _section_of(FIXED[0]).get("utd")
@@ -118,7 +122,7 @@ def test_a_row_is_its_runs_numbers(env: str, label: str, cells: list[str]) -> No
     assert all(map(_finished, fixed.values())), f"{label} {env} s{seed}: a fixed K is unfinished"
     by_k = {k: _score(v) for k, v in fixed.items()}
     best, worst = max(by_k.values()), min(by_k.values())
-    assert cells[4] == _num((_score(d) - worst) / (best - worst), ".2f")
+    assert cells[4] == _num((score - worst) / (best - worst), ".2f")
 
 
 def test_every_finished_run_of_the_study_has_its_row() -> None:
@@ -143,7 +147,7 @@ def _table(text: str, header: str) -> dict[str, list[str]]:
     for line in lines:
         if not line.startswith("|"):
             break
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        cells = _cells(line)
         rows[cells[0]] = cells[1:]
     return rows
 

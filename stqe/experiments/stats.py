@@ -147,9 +147,13 @@ def t_interval(diffs: Sequence[float], confidence: float = CONFIDENCE) -> tuple[
     x = _finite(diffs)
     if x.size < 2:
         return math.nan, math.nan
-    half = float(_st().t.ppf(0.5 + confidence / 2, x.size - 1)) * float(x.std(ddof=1))
-    half /= math.sqrt(x.size)
+    half = _t_half_width(float(x.std(ddof=1)), x.size, confidence)
     return float(x.mean()) - half, float(x.mean()) + half
+
+
+def _t_half_width(sd: float, n: int, confidence: float) -> float:
+    """t_{n−1} · sd / √n: the half-width of :func:`t_interval` for n pairs of SD ``sd``."""
+    return float(_st().t.ppf(0.5 + confidence / 2, n - 1)) * sd / math.sqrt(n)
 
 
 def seeds_for_width(sd: float, width: float, confidence: float = CONFIDENCE) -> int | None:
@@ -160,9 +164,9 @@ def seeds_for_width(sd: float, width: float, confidence: float = CONFIDENCE) -> 
     (2 · z · sd / width)², which no answer is below since t_{n−1} > z."""
     if not (math.isfinite(sd) and math.isfinite(width)) or sd < 0 or width <= 0:
         return None
-    q = 0.5 + confidence / 2
-    n = max(2, math.floor((2 * float(_st().norm.ppf(q)) * sd / width) ** 2))
-    while 2 * float(_st().t.ppf(q, n - 1)) * sd / math.sqrt(n) >= width:
+    z = float(_st().norm.ppf(0.5 + confidence / 2))
+    n = max(2, math.floor((2 * z * sd / width) ** 2))
+    while 2 * _t_half_width(sd, n, confidence) >= width:
         n += 1
     return n
 
