@@ -555,6 +555,7 @@ def test_until_reads_every_run_up_to_one_step(sweep: Path, tmp_path: Path) -> No
     per_seed = [np.mean([sac_return(t, s) for t in range(2000, 12_001, 2000)]) for s in range(3)]
     assert final["sac"]["mean_over_evals"]["mean"] == pytest.approx(np.mean(per_seed))
     assert [u["seed"] for u in data["unfinished"]] == [4]
+    assert data["protocol"]["seeds_unfinished"] == {"stqe / Pendulum-v1": [4]}
     cal = {r["algo"]: r for r in data["calibration"]}["stqe"]  # last row ≤ 12 000: κ 5.6 + .05s
     assert [s["env_step"] for s in cal["seeds"]] == [12_000] * 4
     assert [s["kappa"] for s in cal["seeds"]] == pytest.approx([5.6, 5.65, 5.7, 5.75])
@@ -586,7 +587,8 @@ def test_files_protocol_and_json(built: tuple[Path, dict[str, Any]]) -> None:
     for line in (
         "Evaluation policy: deterministic",
         "Episodes per evaluation: 10",
-        "Seeds: sac / Pendulum-v1: 3 (0, 1, 2); stqe / Pendulum-v1: 5 (0, 1, 2, 3, 4)",
+        "Seeds: sac / Pendulum-v1: 3 (0, 1, 2); "
+        "stqe / Pendulum-v1: 5 (0, 1, 2, 3, 4; unfinished: 3, 4)",
         "s = 10,000 is in 0–10k",
         "percentile bootstrap",
         "trim_mean(x, 0.25)",
@@ -608,6 +610,7 @@ def test_files_protocol_and_json(built: tuple[Path, dict[str, Any]]) -> None:
     # strict JSON (no NaN/Infinity tokens), so any JSON reader can load it
     assert json.loads((out / "report.json").read_text(), parse_constant=no_nan) == data
     assert data["protocol"]["stage_width"] == 10_000
+    assert data["protocol"]["seeds_unfinished"] == {"stqe / Pendulum-v1": [3, 4]}  # sac: none
     assert data["published_table1"]["rows"][0]["stqe_rebinned"] == -855.98
 
 

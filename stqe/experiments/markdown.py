@@ -67,6 +67,19 @@ def _thresholds_text(per_env: dict[str, dict[str, Any]]) -> str:
     return "; ".join(f"{env}: {t['value']:g} ({t['source']})" for env, t in per_env.items())
 
 
+def _seeds_text(p: dict[str, Any]) -> str:
+    """Per group "ALGO / ENV: n (seeds; unfinished: seeds)": the seeds found, the unfinished
+    ones named (they are listed under "Unfinished and failed runs" and never counted final)."""
+    unfinished = p.get("seeds_unfinished", {})
+    parts = []
+    for k, v in p["seeds"].items():
+        text = ", ".join(map(str, v))
+        if unfinished.get(k):
+            text += "; unfinished: " + ", ".join(map(str, unfinished[k]))
+        parts.append(f"{k}: {len(v)} ({text})")
+    return "; ".join(parts)
+
+
 def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
     p, t1 = data["protocol"], data["table1"]
     width = t1["stage_width"]
@@ -75,8 +88,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         f"- Evaluation policy: {p['eval_policy']}",
         f"- Episodes per evaluation: {', '.join(p['episodes_per_eval'])} (run.eval_episodes)",
         f"- Evaluation every: {', '.join(f'{e:,}' for e in p['eval_every'])} env steps",
-        "- Seeds: "
-        + "; ".join(f"{k}: {len(v)} ({', '.join(map(str, v))})" for k, v in p["seeds"].items()),
+        "- Seeds: " + _seeds_text(p),
         f"- Binning: {p['binning']}",
         f"- Confidence intervals: {p['ci']}",
         f"- IQM: {p['iqm']}",

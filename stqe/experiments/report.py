@@ -121,6 +121,11 @@ def protocol(
         "episodes_per_eval": episodes,
         "eval_every": every,
         "seeds": {f"{a} / {e}": [r.seed for r in rs] for (a, e), rs in groups.items()},
+        "seeds_unfinished": {
+            f"{a} / {e}": unf
+            for (a, e), rs in groups.items()
+            if (unf := [r.seed for r in rs if not r.finished])
+        },
         "binning": _binning_rule(width),
         "stage_width": width,
         "ci": stats.CI_DESCRIPTION,
