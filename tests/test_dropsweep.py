@@ -213,7 +213,9 @@ def test_fixed_k_sharing_no_seed_fall_back_to_their_own_seeds(tmp_path: Path) ->
 
 def test_a_balanced_grid_says_nothing_of_unequal_seeds(fams: list[dict[str, Any]]) -> None:
     assert fams[0]["envs"]["Hopper-v5"]["uneven"] is False
-    assert "different finished seeds" not in "\n".join(dropsweep.markdown(fams))
+    assert (fams[0]["across"]["seeds"], fams[0]["across"]["left_out"]) == ([0, 1, 2], {})
+    text = "\n".join(dropsweep.markdown(fams))
+    assert "different finished seeds" not in text and "Left out until" not in text
 
 
 def test_across_envs_normalised_scores_iqm_and_improvement(fams: list[dict[str, Any]]) -> None:
@@ -233,6 +235,51 @@ def test_across_envs_normalised_scores_iqm_and_improvement(fams: list[dict[str, 
     # P(stqe > K0): Hopper 1, HalfCheetah 0.5/9 (500 ties 500, the rest below)
     assert poi["aqe-k0"]["point"] == pytest.approx((1 + 0.5 / 9) / 2)
     assert poi["aqe-k0"]["ci_low"] <= poi["aqe-k0"]["point"] <= poi["aqe-k0"]["ci_high"]
+
+
+def test_across_envs_use_the_seeds_every_variant_has_in_every_env(tmp_path: Path) -> None:
+    """A sweep under way: Hopper complete (the grid above), HalfCheetah's fixed K at seeds
+    0, 1 only, its stqe at 0, 1, 2. Across envs every figure uses seeds 0, 1: HalfCheetah is
+    normalised by K0 (510) and K5 (110), so stqe's 420, 460 read .775, .875; Hopper's .90,
+    .95 (seed 2's 1.10 left out). Per seed (.90 + .775)/2 = .8375, (.95 + .875)/2 = .9125.
+    IQM of (.775 .875 .90 .95), one cut from each end: .8875. P(stqe > K5): Hopper's 290, 300
+    against 300, 310 is 0.5/4, HalfCheetah 1, so .5625. Before, stqe's seed 2 entered its IQM
+    and probability, and its mean had 3 seeds where each fixed K had 2."""
+    for env, by_label in SCORES.items():
+        for label, values in by_label.items():
+            cheetah_fixed = env == "HalfCheetah-v5" and label.startswith("aqe")
+            for seed, v in enumerate(values[:2] if cheetah_fixed else values):
+                _run(tmp_path, label, env, seed, v)
+    fams = dropsweep.drop_sweep(group_runs([load_run(p) for p in find_runs([tmp_path])]))
+    a = fams[0]["across"]
+    assert a["seeds"] == [0, 1]
+    assert a["left_out"] == {"HalfCheetah-v5": [2], "Hopper-v5": [2]}
+    stqe = a["variants"]["stqe"]
+    assert stqe["mean_normalized"]["values"] == pytest.approx([0.8375, 0.9125])
+    assert stqe["iqm_normalized"]["point"] == pytest.approx(0.8875)
+    assert {v["mean_normalized"]["n"] for v in a["variants"].values()} == {2}
+    assert a["improvement"]["stqe"]["aqe-k5"]["point"] == pytest.approx((0.5 / 4 + 1) / 2)
+    assert a["single"]["vs"][a["single"]["label"]]["stqe"]["seeds"] == [0, 1]
+    text = "\n".join(dropsweep.markdown(fams))
+    assert (
+        "use the seeds that every variant has finished in every env, 0, 1, so that no env or "
+        "variant weighs more for having more finished seeds. Left out until the rest catch "
+        "up: HalfCheetah-v5 seed 2; Hopper-v5 seed 2."
+    ) in text
+
+
+def test_across_envs_with_no_seed_shared_fall_back_to_each_variants_own(tmp_path: Path) -> None:
+    """Hopper: K0 and K2 seed 0, stqe seed 1 only; no seed is shared by every variant, so each
+    variant's across-env figures use its own seeds, and a line says so."""
+    for label, seed, v in (("aqe-k0", 0, 100), ("aqe-k2", 0, 300), ("stqe", 1, 200)):
+        _run(tmp_path, label, "Hopper-v5", seed, v)
+    fams = dropsweep.drop_sweep(group_runs([load_run(p) for p in find_runs([tmp_path])]))
+    a = fams[0]["across"]
+    assert (a["seeds"], a["left_out"]) == ([], {})
+    assert a["variants"]["stqe"]["mean_normalized"]["values"] == pytest.approx([0.5])
+    assert "No seed is finished by every variant in every env yet" in "\n".join(
+        dropsweep.markdown(fams)
+    )
 
 
 def test_the_best_single_fixed_k_over_envs(fams: list[dict[str, Any]]) -> None:

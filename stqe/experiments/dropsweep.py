@@ -19,7 +19,8 @@ variants and one tuned variant the report adds (docs/report.md, "Fixed K against
   per seed with a CI over seeds, and as the IQM over all (env, seed) scores with a stratified
   bootstrap CI; the best single fixed K (highest mean normalised score, one K for every env)
   and each tuned variant minus it, paired on seeds; and the probability of improvement
-  P(tuned > fixed K) with a stratified CI.
+  P(tuned > fixed K) with a stratified CI. All of these use the seeds every variant has
+  finished in every env, so the grid they read is balanced while a sweep fills it.
 
 The best fixed K is picked on the same runs it is scored on: it is an oracle with hindsight,
 an upper bound for anyone who must choose K before seeing the results. Only finished runs
@@ -224,10 +225,18 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
     if not full:
         return out
     labels = [*fam["fixed"], *fam["tuned"]]
-    for label in labels:
-        norm = [full[e]["variants"][label].get("normalized_seeds", {}) for e in full]
-        if not all(norm):
-            continue
+    norms = {
+        label: [full[e]["variants"][label].get("normalized_seeds", {}) for e in full]
+        for label in labels
+    }
+    present = [label for label in labels if all(norms[label])]
+    seeds = _balanced_seeds(full, present)
+    out["seeds"] = seeds
+    out["left_out"] = _left_out(full, present, seeds)
+    for label in present:
+        norm = norms[label]
+        if seeds:
+            norm = [{s: n[s] for s in seeds} for n in norm]
         common = _shared_seeds(*norm)
         per_seed = [float(np.mean([n[s] for n in norm])) for s in common]
         point, lo, hi = stats.stratified_interval(
@@ -244,12 +253,39 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
         for f in fam["fixed"]:
             samples: list[list[float]] = []
             for e in full:
-                samples.append([s["score"] for s in full[e]["variants"][t]["seeds"]])
-                samples.append([s["score"] for s in full[e]["variants"][f]["seeds"]])
+                for label in (t, f):
+                    samples.append(
+                        [
+                            s["score"]
+                            for s in full[e]["variants"][label]["seeds"]
+                            if not seeds or s["seed"] in seeds
+                        ]
+                    )
             if all(samples):
                 point, lo, hi = stats.stratified_interval(samples, stats.probability_of_improvement)
                 row[f] = {"point": point, "ci_low": lo, "ci_high": hi}
         out["improvement"][t] = row
+    return out
+
+
+def _balanced_seeds(full: dict[str, dict[str, Any]], labels: Sequence[str]) -> list[Any]:
+    """The seeds that every one of ``labels`` has finished in every env of ``full``: the
+    across-env figures use these only, so that while a sweep fills the grid no env or variant
+    weighs more for having more finished seeds (rliable's score matrices are runs × tasks, one
+    row per seed). Empty when no seed is shared by all; each variant then uses its own."""
+    done = [full[e]["variants"][label]["normalized_seeds"] for e in full for label in labels]
+    return _shared_seeds(*done) if done else []
+
+
+def _left_out(
+    full: dict[str, dict[str, Any]], labels: Sequence[str], seeds: Sequence[Any]
+) -> dict[str, list[Any]]:
+    """Per env the finished seeds of ``labels`` that the across-env figures leave out."""
+    out = {}
+    for e, t in full.items():
+        extra = {s for label in labels for s in t["variants"][label]["normalized_seeds"]}
+        if seeds and (extra := extra - set(seeds)):
+            out[e] = sorted(extra, key=str)
     return out
 
 
@@ -489,6 +525,7 @@ def _across_markdown(fam: dict[str, Any]) -> list[str]:
     for label, v in a["variants"].items():
         mn = v["mean_normalized"]
         rows.append([_k(fam, label), _summ(mn, 2), _interval(v["iqm_normalized"])])
+    lines += _balance_line(a)
     lines += [
         f"Across {len(a['envs'])} env(s) ({', '.join(a['envs'])}): mean normalised score per "
         "seed over envs (CI over seeds), and the IQM of all (env, seed) normalised scores "
@@ -521,6 +558,31 @@ def _across_markdown(fam: dict[str, Any]) -> list[str]:
             "",
         ]
     return lines
+
+
+def _balance_line(a: dict[str, Any]) -> list[str]:
+    """A line naming the seeds the across-env figures use, when finished seeds are left out
+    (or when no seed is shared and each variant uses its own); nothing on a balanced grid."""
+    seeds, left = a.get("seeds", []), a.get("left_out", {})
+    if not a["variants"] or (seeds and not left):
+        return []
+    if not seeds:
+        return [
+            "No seed is finished by every variant in every env yet, so each variant's "
+            "across-env figures use its own seeds shared over the envs.",
+            "",
+        ]
+    word = "seed" if len(seeds) == 1 else "seeds"
+    out = "; ".join(
+        f"{e} seed{'s' if len(v) > 1 else ''} {', '.join(map(str, v))}" for e, v in left.items()
+    )
+    return [
+        f"The across-env figures below (normalised scores, IQM, the best single K, the "
+        f"probability of improvement) use the {word} that every variant has finished in every "
+        f"env, {', '.join(map(str, seeds))}, so that no env or variant weighs more for having "
+        f"more finished seeds. Left out until the rest catch up: {out}.",
+        "",
+    ]
 
 
 def _gap(x: float, of: str = "of the best-to-worst gap ") -> str:
