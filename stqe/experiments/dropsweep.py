@@ -229,14 +229,12 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
         label: [full[e]["variants"][label].get("normalized_seeds", {}) for e in full]
         for label in labels
     }
-    present = [label for label in labels if all(norms[label])]
-    seeds = _balanced_seeds(full, present)
-    out["seeds"] = seeds
-    out["left_out"] = _left_out(full, present, seeds)
-    for label in present:
-        norm = norms[label]
-        if seeds:
-            norm = [{s: n[s] for s in seeds} for n in norm]
+    present = {label: norms[label] for label in labels if all(norms[label])}
+    seeds, left_out = _balanced(present, list(full))
+    out.update(seeds=seeds, left_out=left_out)
+    kept = set(seeds)  # empty: no seed is shared by all, each variant keeps its own
+    for label, by_env in present.items():
+        norm = [{s: v for s, v in n.items() if not kept or s in kept} for n in by_env]
         common = _shared_seeds(*norm)
         per_seed = [float(np.mean([n[s] for n in norm])) for s in common]
         point, lo, hi = stats.stratified_interval(
@@ -258,7 +256,7 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
                         [
                             s["score"]
                             for s in full[e]["variants"][label]["seeds"]
-                            if not seeds or s["seed"] in seeds
+                            if not kept or s["seed"] in kept
                         ]
                     )
             if all(samples):
@@ -268,25 +266,24 @@ def across_envs(fam: dict[str, Any], envs: dict[str, dict[str, Any]]) -> dict[st
     return out
 
 
-def _balanced_seeds(full: dict[str, dict[str, Any]], labels: Sequence[str]) -> list[Any]:
-    """The seeds that every one of ``labels`` has finished in every env of ``full``: the
-    across-env figures use these only, so that while a sweep fills the grid no env or variant
-    weighs more for having more finished seeds (rliable's score matrices are runs × tasks, one
-    row per seed). Empty when no seed is shared by all; each variant then uses its own."""
-    done = [full[e]["variants"][label]["normalized_seeds"] for e in full for label in labels]
-    return _shared_seeds(*done) if done else []
-
-
-def _left_out(
-    full: dict[str, dict[str, Any]], labels: Sequence[str], seeds: Sequence[Any]
-) -> dict[str, list[Any]]:
-    """Per env the finished seeds of ``labels`` that the across-env figures leave out."""
-    out = {}
-    for e, t in full.items():
-        extra = {s for label in labels for s in t["variants"][label]["normalized_seeds"]}
-        if seeds and (extra := extra - set(seeds)):
-            out[e] = sorted(extra, key=str)
-    return out
+def _balanced(
+    norms: dict[str, list[dict[Any, float]]], envs: Sequence[str]
+) -> tuple[list[Any], dict[str, list[Any]]]:
+    """The seeds that every variant of ``norms`` (label -> per env in ``envs`` order, seed ->
+    normalised score) has finished in every env, and per env the finished seeds this leaves
+    out. The across-env figures use these seeds only, so that while a sweep fills the grid no
+    env or variant weighs more for having more finished seeds (rliable's score matrices are
+    runs × tasks, one row per seed). No seeds (and nothing left out) when none is shared by
+    all; each variant then uses its own."""
+    if not norms:
+        return [], {}
+    seeds = _shared_seeds(*(n for by_env in norms.values() for n in by_env))
+    left_out: dict[str, list[Any]] = {}
+    for i, env in enumerate(envs):
+        extra = set().union(*(by_env[i] for by_env in norms.values())) - set(seeds)
+        if seeds and extra:
+            left_out[env] = sorted(extra, key=str)
+    return seeds, left_out
 
 
 def _best_single(fam: dict[str, Any], variants: dict[str, Any]) -> dict[str, Any] | None:
@@ -563,7 +560,7 @@ def _across_markdown(fam: dict[str, Any]) -> list[str]:
 def _balance_line(a: dict[str, Any]) -> list[str]:
     """A line naming the seeds the across-env figures use, when finished seeds are left out
     (or when no seed is shared and each variant uses its own); nothing on a balanced grid."""
-    seeds, left = a.get("seeds", []), a.get("left_out", {})
+    seeds, left = a["seeds"], a["left_out"]
     if not a["variants"] or (seeds and not left):
         return []
     if not seeds:
