@@ -5,6 +5,8 @@ Each row of a per-run table is checked against its run directory's eval.csv: the
 returns, the final return, the score (the mean over evaluations), the per-seed normalised score
 (that seed's best fixed K = 1, worst = 0) and the bias probe at the last evaluation. Every
 finished run of the study must have its row, so a run committed without one fails here.
+Phase 1's per-env and across-env summary tables are checked cell by cell against the phase-1
+report's report.json (its drop sweep).
 The seed study's Table 1 is checked cell by cell against its report's stage table.
 """
 
@@ -162,3 +164,75 @@ def test_the_seed_study_table_is_its_reports_stage_table() -> None:
             m = re.fullmatch(r"(\S+ \[\S+, \S+\]), IQM \S+, (n=\d+)", theirs)
             assert m, theirs
             assert mine.replace("−", "-") == f"{m.group(1)} ({m.group(2)})", stage
+
+
+PHASE1 = ROOT / "benchmarks/results/robustness/phase1/report.json"
+PER_ENV = "| env | best, worst fixed K (score) | tuned | score |"
+ACROSS = "| across "
+
+
+def _rows_under(text: str, header: str) -> tuple[list[str], list[list[str]]]:
+    """The header cells and the row cells of the markdown table whose header starts so."""
+    start = text.index("\n" + header) + 1
+    lines = text[start:].splitlines()
+    rows = []
+    for line in lines[2:]:
+        if not line.startswith("|"):
+            break
+        rows.append(_cells(line))
+    return _cells(lines[0]), rows
+
+
+def _verdict(c: dict, tuned: str) -> str:
+    """The `--pair` verdict in one word, from the tuned variant's side."""
+    if c["verdict"] == f"{tuned} better":
+        return "better"
+    if c["verdict"].endswith(" better"):
+        return "worse"
+    return "undecided" if c.get("undecided") else "tied"
+
+
+def _diff(c: dict, tuned: str, fmt: str) -> str:
+    """'mean [t low, t high] verdict', as README's summary tables write a paired difference."""
+    lo, hi = c["t_interval"]
+    return f"{_num(c['diff']['mean'], fmt)} [{_num(lo, fmt)}, {_num(hi, fmt)}] {_verdict(c, tuned)}"
+
+
+def _ci(s: dict) -> str:
+    return f"{_num(s['mean'], '.2f')} [{_num(s['ci_low'], '.2f')}, {_num(s['ci_high'], '.2f')}]"
+
+
+def _k(sweep: dict, label: str) -> str:
+    return _num(sweep["fixed"][label], "g")
+
+
+def test_the_phase_1_tables_are_the_phase_1_reports() -> None:
+    """README's per-env and across-env summary tables are the phase-1 report's drop sweep."""
+    sweep = json.loads(PHASE1.read_text(encoding="utf-8"))["drop_sweep"][0]
+    text = _section_text(SECTION)
+    _, rows = _rows_under(text, PER_ENV)
+    expected = []
+    for env, e in sweep["envs"].items():
+        fixed = (
+            f"K = {_k(sweep, e['best'])} ({e['best_mean']:.1f}), "
+            f"K = {_k(sweep, e['worst'])} ({e['worst_mean']:.1f})"
+        )
+        for t in sweep["tuned"]:
+            v, c = e["variants"][t], e["tuned"][t]
+            score = format(v["score"]["mean"], ".1f")
+            best, worst = _diff(c["vs_best"], t, "+.1f"), _diff(c["vs_worst"], t, "+.1f")
+            expected.append([env, fixed, f"`{t}`", score, best, worst, _ci(v["normalized"])])
+    assert rows == expected
+
+    across, single = sweep["across"], sweep["across"]["single"]
+    seeds = across["seeds"]
+    head, rows = _rows_under(text, ACROSS)
+    assert head[0] == f"across {' and '.join(across['envs'])}, seeds {seeds[0]}–{seeds[-1]}"
+    assert head[2] == f"− best single K (K = {_k(sweep, single['label'])}) [t interval]"
+    expected = []
+    for lb in [*sweep["fixed"], *sweep["tuned"]]:
+        name = f"`{lb}` (K = {_k(sweep, lb)})" if lb in sweep["fixed"] else f"`{lb}`"
+        c = single["vs"][single["label"]].get(lb)
+        diff = "" if c is None else _diff(c, lb, "+.2f")
+        expected.append([name, _ci(across["variants"][lb]["mean_normalized"]), diff])
+    assert rows == expected
