@@ -142,16 +142,21 @@ def test_every_finished_run_of_the_study_has_its_row() -> None:
 SEED_STUDY = ROOT / "benchmarks/results/seed_study/report.md"
 
 
-def _table(text: str, header: str) -> dict[str, list[str]]:
-    """The rows (first cell -> the other cells) of the markdown table under ``header``."""
-    lines = text[text.index(header) :].splitlines()[2:]
-    rows = {}
-    for line in lines:
+def _rows_under(text: str, header: str) -> tuple[list[str], list[list[str]]]:
+    """The header cells and the row cells of the markdown table whose header starts so."""
+    start = text.index("\n" + header) + 1
+    lines = text[start:].splitlines()
+    rows = []
+    for line in lines[2:]:
         if not line.startswith("|"):
             break
-        cells = _cells(line)
-        rows[cells[0]] = cells[1:]
-    return rows
+        rows.append(_cells(line))
+    return _cells(lines[0]), rows
+
+
+def _table(text: str, header: str) -> dict[str, list[str]]:
+    """The rows (first cell -> the other cells) of the markdown table under ``header``."""
+    return {cells[0]: cells[1:] for cells in _rows_under(text, header)[1]}
 
 
 def test_the_seed_study_table_is_its_reports_stage_table() -> None:
@@ -169,18 +174,6 @@ def test_the_seed_study_table_is_its_reports_stage_table() -> None:
 PHASE1 = ROOT / "benchmarks/results/robustness/phase1/report.json"
 PER_ENV = "| env | best, worst fixed K (score) | tuned | score |"
 ACROSS = "| across "
-
-
-def _rows_under(text: str, header: str) -> tuple[list[str], list[list[str]]]:
-    """The header cells and the row cells of the markdown table whose header starts so."""
-    start = text.index("\n" + header) + 1
-    lines = text[start:].splitlines()
-    rows = []
-    for line in lines[2:]:
-        if not line.startswith("|"):
-            break
-        rows.append(_cells(line))
-    return _cells(lines[0]), rows
 
 
 def _verdict(c: dict, tuned: str) -> str:
