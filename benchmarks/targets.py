@@ -13,7 +13,7 @@ not created the run directories of the seeds it has not started, which the repor
         --target CartPole-v1=475 --target Acrobot-v1=-100 --out benchmarks/results/discrete_targets
 
 Without ``--target`` an env's target is its Gymnasium ``reward_threshold`` (as in the report's
-steps-to-threshold table).
+steps-to-threshold table; Pendulum-v1 −200); an env with neither needs ``--target``.
 """
 
 from __future__ import annotations
@@ -116,6 +116,11 @@ def main() -> None:
     report = json.loads(args.report.read_text())
     envs = sorted({g["env"] for g in report["final_return"]})
     targets = env_thresholds(envs, parse_thresholds(args.target))
+    if missing := [e for e, t in targets.items() if t["value"] is None]:
+        p.error(
+            f"no target for {', '.join(missing)}: no Gymnasium reward_threshold; pass "
+            + " ".join(f"--target {e}=RETURN" for e in missing)
+        )
     if args.seeds < 0:
         p.error(f"--seeds must be 0 or more, got {args.seeds}")
     rows = check(report, targets, args.seeds)

@@ -277,21 +277,49 @@ def test_steps_to_threshold(sweep: Path) -> None:
     assert never["sac"]["reached"] == 0 and math.isnan(never["sac"]["median"])
 
 
-def test_thresholds_per_env_default_to_gymnasium_then_minus_200() -> None:
-    envs = ["CartPole-v1", "Acrobot-v1", "Pendulum-v1", "NoSuchEnv-v0"]
+def test_thresholds_per_env_default_to_gymnasium_then_pendulums_minus_200_else_none() -> None:
+    envs = ["CartPole-v1", "Acrobot-v1", "Pendulum-v1", "Walker2d-v5", "NoSuchEnv-v0"]
     got = report.env_thresholds(envs)
     assert {e: t["value"] for e, t in got.items()} == {
         "CartPole-v1": 475.0,
         "Acrobot-v1": -100.0,
-        "Pendulum-v1": -200.0,  # no registered reward_threshold
-        "NoSuchEnv-v0": -200.0,
+        "Pendulum-v1": -200.0,  # no registered reward_threshold: the project's line
+        "Walker2d-v5": None,  # none registered, and no line of ours: no threshold
+        "NoSuchEnv-v0": None,
     }
     assert got["CartPole-v1"]["source"] == "Gymnasium reward_threshold"
     assert got["Pendulum-v1"]["source"] == "default"
+    assert "--threshold ENV=RETURN" in got["Walker2d-v5"]["source"]
+    given = report.env_thresholds(["Walker2d-v5"], {"Walker2d-v5": 3000.0})
+    assert given["Walker2d-v5"] == {"value": 3000.0, "source": "given"}
     mixed = report.env_thresholds(envs[:2], {"CartPole-v1": 400.0})
     assert (mixed["CartPole-v1"]["value"], mixed["CartPole-v1"]["source"]) == (400.0, "given")
     assert mixed["Acrobot-v1"]["value"] == -100.0
     assert {t["value"] for t in report.env_thresholds(envs, -150.0).values()} == {-150.0}
+
+
+def test_an_env_without_a_threshold_gets_no_steps_to_threshold_rows(tmp_path: Path) -> None:
+    """Walker2d-v5 has no reward_threshold: no made-up line (−200 would be reached by every run
+    at 2000), the heading says how to give one, Fig. 9 zooms on the curves alone, and
+    ``--threshold Walker2d-v5=R`` brings the rows back."""
+    root = tmp_path / "runs"
+    for s in range(2):
+        make_run(root, "sac", s, 10_000, lambda step, seed: step / 10 + seed, env="Walker2d-v5",
+                 steps=10_000, status={"status": "finished"})  # fmt: skip
+    make_run(root, "sac", 0, 10_000, sac_return, steps=10_000, status={"status": "finished"})
+    md = report.write_report([root], tmp_path / "o1").read_text()
+    data = json.loads((tmp_path / "o1" / "report.json").read_text())
+    st = data["steps_to_threshold"]
+    assert st["threshold"]["Walker2d-v5"]["value"] is None
+    assert [g["env"] for g in st["groups"]] == ["Pendulum-v1"]
+    assert "Walker2d-v5: none (no Gymnasium reward_threshold; pass --threshold ENV=RETURN)" in md
+    # mean curve (seeds 0, 1) 200.5, 400.5, …, 1000.5 at 2k, 4k, …, 10k; after the first third
+    # (> 3333): 400.5 … 1000.5, less 10 % of that range (60): 340.5, floored to 340
+    assert data["fig9_zoom"]["Walker2d-v5"] == 340.0
+    report.write_report([root], tmp_path / "o2", threshold={"Walker2d-v5": 600.0})
+    given = json.loads((tmp_path / "o2" / "report.json").read_text())["steps_to_threshold"]
+    walker = next(g for g in given["groups"] if g["env"] == "Walker2d-v5")
+    assert [s["step"] for s in walker["seeds"]] == [6000, 6000]  # 600 + seed ≥ 600 at 6000
 
 
 def test_fig9_zoom_keeps_pendulums_minus_300_and_follows_other_thresholds() -> None:

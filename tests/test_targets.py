@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import importlib.util
+import json
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -60,3 +63,22 @@ def test_planned_seeds_not_yet_started_read_as_incomplete() -> None:
     assert "| aqe | CartPole-v1 | 475 (given) | 2/3 |" in targets.markdown(
         targets.check(report, goal, seeds=3), "cmd"
     )
+
+
+def test_an_env_without_a_target_is_an_error_that_names_the_flag(tmp_path: Path) -> None:
+    """Walker2d-v5 has no reward_threshold: the checker stops and says which --target to pass,
+    writes nothing; with the flag it checks."""
+    group = {**_group("sac", [900.0], 1, (None, None)), "env": "Walker2d-v5"}
+    path = tmp_path / "report.json"
+    path.write_text(json.dumps({"final_return": [group]}))
+    script = [sys.executable, str(ROOT / "benchmarks" / "targets.py"), str(path)]
+    bare = subprocess.run([*script, "--out", str(tmp_path / "t")], capture_output=True, text=True)
+    assert bare.returncode == 2
+    assert (
+        "no target for Walker2d-v5" in bare.stderr and "--target Walker2d-v5=RETURN" in bare.stderr
+    )
+    assert not (tmp_path / "t.json").exists()
+    given = [*script, "--target", "Walker2d-v5=800", "--out", str(tmp_path / "t")]
+    subprocess.run(given, check=True, capture_output=True)
+    (row,) = json.loads((tmp_path / "t.json").read_text())["rows"]
+    assert (row["target"], row["met"]) == (800.0, True)

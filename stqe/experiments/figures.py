@@ -114,13 +114,14 @@ def env_colours(envs: Iterable[str]) -> dict[str, str]:
 def zoom_from_data(
     groups: dict[tuple[str, str], list[Run]], thresholds: Mapping[str, Mapping[str, Any]]
 ) -> dict[str, float]:
-    """Fig. 9's lower y limit per env: the lower of :func:`zoom_bottom` of its threshold and
-    the lowest mean curve (over seeds) after the first third of the steps, less 10 % of that
-    curve range: the later part of training fills the panel whatever the threshold (Hopper-v5's
-    3800 alone would leave it nearly empty)."""
+    """Fig. 9's lower y limit per env: the lower of :func:`zoom_bottom` of its threshold (an env
+    with none: the curves alone) and the lowest mean curve (over seeds) after the first third
+    of the steps, less 10 % of that curve range: the later part of training fills the panel
+    whatever the threshold (Hopper-v5's 3800 alone would leave it nearly empty)."""
     out: dict[str, float] = {}
     for env in _envs(groups):
-        base = zoom_bottom(float(thresholds[env]["value"])) if env in thresholds else math.inf
+        value = thresholds.get(env, {}).get("value")
+        base = math.inf if value is None else zoom_bottom(float(value))
         late: list[float] = []
         for (_, e), runs in groups.items():
             if e != env:

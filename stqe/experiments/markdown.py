@@ -57,14 +57,22 @@ def _cell_md(s: dict[str, Any], bold: bool) -> str:
 
 def _zoom_text(data: dict[str, Any]) -> str:
     zoom = data.get("fig9_zoom") or {
-        e: zoom_bottom(t["value"]) for e, t in data["steps_to_threshold"]["threshold"].items()
+        e: zoom_bottom(t["value"])
+        for e, t in data["steps_to_threshold"]["threshold"].items()
+        if t["value"] is not None
     }
     return ", ".join(f"{e}: {v:g}" for e, v in zoom.items())
 
 
 def _thresholds_text(per_env: dict[str, dict[str, Any]]) -> str:
-    """Per env "ENV: value (source)", joined by "; " (the protocol line and the heading)."""
-    return "; ".join(f"{env}: {t['value']:g} ({t['source']})" for env, t in per_env.items())
+    """Per env "ENV: value (source)", joined by "; " (the protocol line and the heading); an
+    env with no threshold reads "ENV: none (how to give one)"."""
+    return "; ".join(
+        f"{env}: none ({t['source'].removeprefix('none: ')})"
+        if t["value"] is None
+        else f"{env}: {t['value']:g} ({t['source']})"
+        for env, t in per_env.items()
+    )
 
 
 def _seeds_text(p: dict[str, Any]) -> str:

@@ -63,7 +63,7 @@ from stqe.experiments.runs import (
     planned_steps,
 )
 from stqe.experiments.tables import (
-    DEFAULT_THRESHOLD,
+    DEFAULT_THRESHOLDS,
     Thresholds,
     calibration_table,
     env_thresholds,
@@ -275,7 +275,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="[ENV=]RETURN",
         help="return for the steps-to-threshold table: one number for every env, or ENV=RETURN "
         "(repeatable); default per env: its Gymnasium reward_threshold (CartPole-v1 475, "
-        f"Acrobot-v1 -100, ...), else {DEFAULT_THRESHOLD:g}",
+        "Acrobot-v1 -100, ...), else "
+        + ", ".join(f"{e} {v:g}" for e, v in DEFAULT_THRESHOLDS.items())
+        + "; other envs: none (no steps-to-threshold rows)",
     )
     p.add_argument(
         "--stage", type=int, default=10_000, help="stage width in env steps (default: 10000)"

@@ -15,9 +15,15 @@ import numpy as np
 from stqe.experiments import stats
 from stqe.experiments.runs import CALIB_REQUIRED, Run, _algo_key, _envs
 
-#: Steps-to-threshold return of an env with no given value and no Gymnasium reward_threshold
-#: (Pendulum-v1 has none; −200 is this project's "learned to swing up" line).
-DEFAULT_THRESHOLD = -200.0
+#: Steps-to-threshold returns of envs with no Gymnasium reward_threshold that this project
+#: knows a line for: Pendulum-v1 (the built-in default env), −200, "learned to swing up"
+#: (spec §8.2). Any other env without one gets no threshold unless ``--threshold`` names it: a
+#: made-up line (−200 on Walker2d-v5 is reached by every run at its first evaluation) would
+#: read as a result.
+DEFAULT_THRESHOLDS: dict[str, float] = {"Pendulum-v1": -200.0}
+
+#: The ``source`` of an env that has no threshold (its ``value`` is None).
+NO_THRESHOLD = "none: no Gymnasium reward_threshold; pass --threshold ENV=RETURN"
 
 Thresholds = float | Mapping[str, float] | None
 
@@ -184,7 +190,8 @@ def first_step_at(steps: np.ndarray, values: np.ndarray, threshold: float) -> in
 def env_thresholds(envs: Iterable[str], given: Thresholds = None) -> dict[str, dict[str, Any]]:
     """Per env the steps-to-threshold return and where it comes from: ``given`` (one number for
     every env, or a mapping env -> number), else the env's Gymnasium ``reward_threshold``
-    (CartPole-v1 475, Acrobot-v1 −100, Hopper-v5 3800, ...), else ``DEFAULT_THRESHOLD``."""
+    (CartPole-v1 475, Acrobot-v1 −100, Hopper-v5 3800, ...), else ``DEFAULT_THRESHOLDS``
+    (Pendulum-v1 −200), else none: ``{"value": None, "source": NO_THRESHOLD}``."""
     out: dict[str, dict[str, Any]] = {}
     for env in envs:
         if isinstance(given, (int, float)):
@@ -193,8 +200,10 @@ def env_thresholds(envs: Iterable[str], given: Thresholds = None) -> dict[str, d
             out[env] = {"value": float(given[env]), "source": "given"}
         elif (registered := _reward_threshold(env)) is not None:
             out[env] = {"value": registered, "source": "Gymnasium reward_threshold"}
+        elif env in DEFAULT_THRESHOLDS:
+            out[env] = {"value": DEFAULT_THRESHOLDS[env], "source": "default"}
         else:
-            out[env] = {"value": DEFAULT_THRESHOLD, "source": "default"}
+            out[env] = {"value": None, "source": NO_THRESHOLD}
     return out
 
 
@@ -213,11 +222,13 @@ def threshold_table(
     groups: dict[tuple[str, str], list[Run]], threshold: Thresholds = None
 ) -> list[dict[str, Any]]:
     """Per group: first eval step with return_mean >= its env's threshold (env_thresholds) per
-    seed, median, count."""
+    seed, median, count; groups of an env with no threshold have no row."""
     per_env = env_thresholds(_envs(groups), threshold)
     rows = []
     for (algo, env), runs in groups.items():
         value = per_env[env]["value"]
+        if value is None:
+            continue
         seeds = []
         for r in runs:
             step = first_step_at(r.eval["env_step"], r.eval["return_mean"], value)
