@@ -316,6 +316,7 @@ def test_an_env_without_a_threshold_gets_no_steps_to_threshold_rows(tmp_path: Pa
     # mean curve (seeds 0, 1) 200.5, 400.5, …, 1000.5 at 2k, 4k, …, 10k; after the first third
     # (> 3333): 400.5 … 1000.5, less 10 % of that range (60): 340.5, floored to 340
     assert data["fig9_zoom"]["Walker2d-v5"] == 340.0
+    assert "Walker2d-v5: 340; Walker2d-v5: no threshold, the curves alone" in md
     report.write_report([root], tmp_path / "o2", threshold={"Walker2d-v5": 600.0})
     given = json.loads((tmp_path / "o2" / "report.json").read_text())["steps_to_threshold"]
     walker = next(g for g in given["groups"] if g["env"] == "Walker2d-v5")

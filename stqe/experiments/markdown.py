@@ -61,7 +61,9 @@ def _zoom_text(data: dict[str, Any]) -> str:
         for e, t in data["steps_to_threshold"]["threshold"].items()
         if t["value"] is not None
     }
-    return ", ".join(f"{e}: {v:g}" for e, v in zoom.items())
+    bare = [e for e, t in data["steps_to_threshold"]["threshold"].items() if t["value"] is None]
+    text = ", ".join(f"{e}: {v:g}" for e, v in zoom.items())
+    return text + (f"; {', '.join(bare)}: no threshold, the curves alone" if bare else "")
 
 
 def _thresholds_text(per_env: dict[str, dict[str, Any]]) -> str:
