@@ -70,7 +70,7 @@ def _thresholds_text(per_env: dict[str, dict[str, Any]]) -> str:
     """Per env "ENV: value (source)", joined by "; " (the protocol line and the heading); an
     env with no threshold reads "ENV: none (how to give one)"."""
     return "; ".join(
-        f"{env}: none ({t['source'].removeprefix('none: ')})"
+        f"{env}: none ({t['source']})"
         if t["value"] is None
         else f"{env}: {t['value']:g} ({t['source']})"
         for env, t in per_env.items()

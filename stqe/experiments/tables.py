@@ -23,7 +23,7 @@ from stqe.experiments.runs import CALIB_REQUIRED, Run, _algo_key, _envs
 DEFAULT_THRESHOLDS: dict[str, float] = {"Pendulum-v1": -200.0}
 
 #: The ``source`` of an env that has no threshold (its ``value`` is None).
-NO_THRESHOLD = "none: no Gymnasium reward_threshold; pass --threshold ENV=RETURN"
+NO_THRESHOLD = "no Gymnasium reward_threshold; pass --threshold ENV=RETURN"
 
 Thresholds = float | Mapping[str, float] | None
 
