@@ -108,11 +108,11 @@ def _binning_rule(width: int) -> str:
 def protocol(
     groups: dict[tuple[str, str], list[Run]],
     width: int,
-    threshold: Thresholds,
+    thresholds: dict[str, dict[str, Any]],
     command: str,
     until: int | None = None,
 ) -> dict[str, Any]:
-    """What the report's numbers rest on."""
+    """What the report's numbers rest on; ``thresholds``: per env, from env_thresholds."""
     episodes = sorted({str(r.eval_episodes) for rs in groups.values() for r in rs})
     every = sorted({r.eval_every for rs in groups.values() for r in rs})
     return {
@@ -130,7 +130,7 @@ def protocol(
         "stage_width": width,
         "ci": stats.CI_DESCRIPTION,
         "iqm": "interquartile mean over seeds: scipy.stats.trim_mean(x, 0.25)",
-        "threshold": env_thresholds(_envs(groups), threshold),
+        "threshold": thresholds,
         "commit": git_commit(),
         "versions": {
             d: package_version(d) for d in ("stqe", "torch", "numpy", "scipy", "matplotlib")
@@ -168,8 +168,9 @@ def build_report(
         )
     table = stage_table(groups, stage)
     paired = paired_table(table, pairs)
+    thresholds = env_thresholds(_envs(groups), threshold)
     data: dict[str, Any] = {
-        "protocol": protocol(groups, stage, threshold, command, until),
+        "protocol": protocol(groups, stage, thresholds, command, until),
         "runs": [run_row(r) for rs in groups.values() for r in rs],
         "table1": {"stage_width": stage, "rule": _binning_rule(stage), "envs": table},
         "paired_differences": paired,
@@ -179,13 +180,13 @@ def build_report(
         "unfinished": unfinished_runs([r for rs in groups.values() for r in rs]),
         "planned": planned_runs(paths),
         "steps_to_threshold": {
-            "threshold": env_thresholds(_envs(groups), threshold),
+            "threshold": thresholds,
             "groups": threshold_table(groups, threshold),
         },
         "published_table1": published_table1(table, stage),
         "drop_sweep": drop_sweep(groups),
     }
-    data["fig9_zoom"] = zoom_from_data(groups, data["steps_to_threshold"]["threshold"])
+    data["fig9_zoom"] = zoom_from_data(groups, thresholds)
     if len(_envs(groups)) > 1:
         data["performance_profile"] = profile_data(groups)
     return runs, data
