@@ -71,10 +71,11 @@ from stqe.experiments.tables import (
     profile_data,
     run_row,
     stage_table,
-    threshold_table,
+    threshold_rows,
     unfinished_runs,
 )
 from stqe.experiments.tables import first_step_at as first_step_at
+from stqe.experiments.tables import threshold_table as threshold_table
 from stqe.fsio import save_text
 
 
@@ -181,7 +182,7 @@ def build_report(
         "planned": planned_runs(paths),
         "steps_to_threshold": {
             "threshold": thresholds,
-            "groups": threshold_table(groups, threshold),
+            "groups": threshold_rows(groups, thresholds),
         },
         "published_table1": published_table1(table, stage),
         "drop_sweep": drop_sweep(groups),

@@ -223,7 +223,13 @@ def threshold_table(
 ) -> list[dict[str, Any]]:
     """Per group: first eval step with return_mean >= its env's threshold (env_thresholds) per
     seed, median, count; groups of an env with no threshold have no row."""
-    per_env = env_thresholds(_envs(groups), threshold)
+    return threshold_rows(groups, env_thresholds(_envs(groups), threshold))
+
+
+def threshold_rows(
+    groups: dict[tuple[str, str], list[Run]], per_env: dict[str, dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """threshold_table's rows from thresholds already resolved per env (env_thresholds)."""
     rows = []
     for (algo, env), runs in groups.items():
         value = per_env[env]["value"]
