@@ -123,6 +123,22 @@ def _stage(data: dict[str, Any], label: str) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------- statistics
+def test_probe_median_skips_the_warmup_and_probe_off_evaluations() -> None:
+    from stqe.experiments.runs import Run
+    from stqe.experiments.tables import _median_after_warmup
+
+    def run(steps: list[int], bias: list[float], warmup: int) -> Run:
+        ev = {"env_step": np.array(steps, float), "bias_mean": np.array(bias, float)}
+        return Run(Path("r"), "sac", "Pendulum-v1", 0, 30, 10, 1, ev, {}, "finished",
+                   "status.json", "", 30, config={"run": {"warmup": warmup}})  # fmt: skip
+
+    # after the warm-up (10): 3.0, NaN (probe off), 1.0, 7.0 → median of 3, 1, 7
+    assert _median_after_warmup(run([10, 20, 30, 40, 50], [99, 3, math.nan, 1, 7], 10)) == 3.0
+    assert _median_after_warmup(run([10, 20], [1.0, 2.0], 0)) == 1.5
+    assert math.isnan(_median_after_warmup(run([10], [5.0], 10)))  # nothing after it
+    assert math.isnan(_median_after_warmup(run([20, 30], [math.nan, math.nan], 10)))
+
+
 def test_stage_binning_rule() -> None:
     assert stats.stage_index(10_000, 10_000) == 0  # (0, 10k]
     assert stats.stage_index(10_002, 10_000) == 1  # (10k, 20k]
@@ -237,6 +253,14 @@ def test_unfinished_runs_are_not_final(built: tuple[Path, dict[str, Any]]) -> No
     assert probe["values"] == pytest.approx([-0.5, -0.49, -0.48])
     assert [s["probe_bias"] for s in final["sac"]["seeds"]] == pytest.approx([-0.5, -0.49, -0.48])
     assert "-0.490 [-0.500, -0.480]" in md.read_text()
+    # its median over the evaluations after the warm-up (the default 5000: 6000, ..., 30 000),
+    # at their middle step 18 000: 0.5 − 0.6 + 0.01·seed
+    med = final["sac"]["probe_bias_median"]
+    assert med["values"] == pytest.approx([-0.1, -0.09, -0.08])
+    assert [s["probe_bias_median"] for s in final["sac"]["seeds"]] == pytest.approx(
+        [-0.1, -0.09, -0.08]
+    )
+    assert "-0.090 [-0.100, -0.080]" in md.read_text()
     unf = {u["seed"]: u for u in data["unfinished"]}
     assert set(unf) == {3, 4}
     assert (unf[3]["status"], unf[3]["last_eval_step"], unf[3]["reached"]) == (

@@ -182,11 +182,13 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         " per run the mean of all its evaluations (the area under its learning curve), then the"
         " same statistics over seeds. Probe bias: the critic-bias probe's (Q̄ − R̄)/max(|R̄|, 10)"
         " at that last evaluation (eval.csv bias_mean; > 0: overestimation; — where the probe"
-        " is off). Wall time: hours per run, summed over the processes that ran it (train.csv"
-        " wall_time; repeated steps after a resume count twice), mean (min–max); runs shared"
-        " the machine with others, so it is not a speed benchmark. Steps/s: per run the median"
-        " of train.csv's env_steps_per_s over its logging windows after the warm-up (a busier"
-        " stretch moves it less than the total), mean (min–max).",
+        " is off); median: per run its median over the evaluations after the warm-up, which"
+        " one collapsed evaluation moves little. Wall time: hours per run, summed over the"
+        " processes that ran it (train.csv wall_time; repeated steps after a resume count"
+        " twice), mean (min–max); runs shared the machine with others, so it is not a speed"
+        " benchmark. Steps/s: per run the median of train.csv's env_steps_per_s over its"
+        " logging windows after the warm-up (a busier stretch moves it less than the total),"
+        " mean (min–max).",
         "",
     ]
     rows = []
@@ -202,6 +204,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
                 _num(r["iqm"]),
                 f"{_num(r['mean_over_evals']['mean'])} {_ci(r['mean_over_evals'])}",
                 _probe_cell(r.get("probe_bias")),
+                _probe_cell(r.get("probe_bias_median")),
                 _hours_cell(r.get("wall_hours")),
                 _hours_cell(r.get("steps_per_s"), digits=1),
                 per_seed,
@@ -216,6 +219,7 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         "IQM",
         "mean over evaluations",
         "probe bias",
+        "probe bias, median",
         "wall time (h)",
         "steps/s",
     ]

@@ -76,13 +76,15 @@ def stage_table(groups: dict[tuple[str, str], list[Run]], width: int) -> dict[st
 def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]]:
     """Per group: the last evaluation of each finished run (mean, CI, IQM, per seed), the
     mean over all its evaluations (the area under its learning curve per evaluation), and the
-    critic-bias probe's normalised bias at that last evaluation (NaN where the probe is off)."""
+    critic-bias probe's normalised bias at that last evaluation and its median over the
+    evaluations after the warm-up (NaN where the probe is off)."""
     rows = []
     for (algo, env), runs in groups.items():
         done = [r for r in runs if r.finished and r.eval["env_step"].size]
         pairs = [(r.seed, float(r.eval["return_mean"][-1]), r.last_eval_step) for r in done]
         over = [float(np.mean(r.eval["return_mean"])) for r in done]
         probe = [_last(r.eval.get("bias_mean")) for r in done]
+        probe_med = [_median_after_warmup(r) for r in done]
         hours = [r.wall_s / 3600 for r in done]
         rates = [r.steps_per_s for r in done]
         s = stats.summarize([v for _, v, _ in pairs])
@@ -93,6 +95,7 @@ def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]
                 **s.to_dict(),
                 "mean_over_evals": stats.summarize(over).to_dict(),
                 "probe_bias": stats.summarize(probe).to_dict(),
+                "probe_bias_median": stats.summarize(probe_med).to_dict(),
                 "wall_hours": stats.summarize(hours).to_dict(),
                 "steps_per_s": stats.summarize(rates).to_dict(),
                 "n_runs": len(runs),
@@ -104,11 +107,12 @@ def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]
                         "env_step": st,
                         "mean_over_evals": m,
                         "probe_bias": b,
+                        "probe_bias_median": bm,
                         "wall_hours": h,
                         "steps_per_s": sp,
                     }
-                    for (sd, v, st), m, b, h, sp in zip(
-                        pairs, over, probe, hours, rates, strict=True
+                    for (sd, v, st), m, b, bm, h, sp in zip(
+                        pairs, over, probe, probe_med, hours, rates, strict=True
                     )
                 ],
             }
@@ -119,6 +123,19 @@ def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]
 def _last(col: np.ndarray | None) -> float:
     """The last entry of an eval.csv column (NaN if the column is absent or empty)."""
     return float(col[-1]) if col is not None and col.size else math.nan
+
+
+def _median_after_warmup(r: Run) -> float:
+    """The median of a run's probe bias (eval.csv ``bias_mean``) over its evaluations after
+    the warm-up (env step > ``warmup``: an evaluation at the warm-up's end probes critics that
+    no gradient step has trained), NaN entries (probe off) left out; NaN when none is left.
+    One collapsed evaluation moves it little where the last evaluation's probe is that one."""
+    col = r.eval.get("bias_mean")
+    if col is None or not col.size:
+        return math.nan
+    warmup = int(r.config.get("run", {}).get("warmup", 0))
+    vals = col[(r.eval["env_step"] > warmup) & ~np.isnan(col)]
+    return float(np.median(vals)) if vals.size else math.nan
 
 
 def calibration_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]]:
