@@ -573,6 +573,18 @@ def test_wall_time_sums_the_processes_that_ran_a_run(tmp_path: Path) -> None:
     _, data = report.build_report([run])
     (row,) = data["final_return"]
     assert row["wall_hours"]["values"] == [2.5] and row["seeds"][0]["wall_hours"] == 2.5
+    assert data["compute"] == {"hours": 2.5, "runs": 1, "runs_without_time": 0}
+    # beside a finished run without a train.csv: its time is unknown, the sum leaves it out
+    other = make_run(tmp_path / "r2", "sac", 1, 10_000, sac_return, steps=10_000,
+                     status={"status": "finished"})  # fmt: skip
+    _, data = report.build_report([run, other])
+    assert data["compute"] == {"hours": 2.5, "runs": 1, "runs_without_time": 1}
+    md = report.write_report([run, other], tmp_path / "out")
+    assert (
+        "Compute: the 1 finished run(s) with a wall time took 2.5 run-hours in all"
+        in md.read_text()
+    )
+    assert "1 finished run(s) have no train.csv wall time." in md.read_text()
     assert math.isnan(report.load_run(make_run(tmp_path / "q", "sac", 1, 2000, sac_return)).wall_s)
 
 

@@ -39,6 +39,18 @@ def _probe_cell(s: dict[str, Any] | None) -> str:
     return f"{s['mean']:+.3f} {_ci(s, '+.3f')}"
 
 
+def _compute_line(c: dict[str, Any]) -> str:
+    """The compute the finished runs took, in run-hours (tables.compute_total)."""
+    line = (
+        f"Compute: the {c['runs']} finished run(s) with a wall time took {c['hours']:.1f}"
+        " run-hours in all (the wall-time column summed over runs; runs that shared the"
+        " machine each count their own hours)"
+    )
+    if c["runs_without_time"]:
+        line += f"; {c['runs_without_time']} finished run(s) have no train.csv wall time"
+    return line + "."
+
+
 def _hours_cell(s: dict[str, Any] | None, digits: int = 2) -> str:
     """``mean (min–max)`` of a per-run quantity (wall hours, steps/s); — without values."""
     if not s or s["n"] == 0:
@@ -227,6 +239,8 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
         *_md_table([*header, "per seed"], rows),
         "",
     ]
+    if data.get("compute"):
+        lines += [_compute_line(data["compute"]), ""]
     if data.get("calibration"):
         lines += [
             "## Calibration at the end (finished runs)",

@@ -66,6 +66,7 @@ from stqe.experiments.tables import (
     DEFAULT_THRESHOLDS,
     Thresholds,
     calibration_table,
+    compute_total,
     env_thresholds,
     final_table,
     profile_data,
@@ -187,6 +188,7 @@ def build_report(
         "published_table1": published_table1(table, stage),
         "drop_sweep": drop_sweep(groups),
     }
+    data["compute"] = compute_total(data["final_return"])
     data["fig9_zoom"] = zoom_from_data(groups, thresholds)
     if len(_envs(groups)) > 1:
         data["performance_profile"] = profile_data(groups)

@@ -120,6 +120,19 @@ def final_table(groups: dict[tuple[str, str], list[Run]]) -> list[dict[str, Any]
     return rows
 
 
+def compute_total(final_rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The compute the finished runs of :func:`final_table` took: their wall hours summed
+    (run-hours: runs that ran side by side each count their own), how many runs that sums, and
+    how many finished runs have no wall time (no train.csv)."""
+    hours = [s["wall_hours"] for r in final_rows for s in r["seeds"]]
+    known = [h for h in hours if math.isfinite(h)]
+    return {
+        "hours": float(sum(known)),
+        "runs": len(known),
+        "runs_without_time": len(hours) - len(known),
+    }
+
+
 def _last(col: np.ndarray | None) -> float:
     """The last entry of an eval.csv column (NaN if the column is absent or empty)."""
     return float(col[-1]) if col is not None and col.size else math.nan
