@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from stqe.experiments import dropsweep, report, stats
+from stqe.experiments.formatting import fnum
 from stqe.experiments.runs import find_runs, group_runs, load_run
 from stqe.presets import make_config
 
@@ -501,3 +502,19 @@ def test_a_probability_of_zero_is_printed() -> None:
     assert dropsweep._interval({"point": 0.0, "ci_low": 0.0, "ci_high": 0.5}) == "0.00 [0.00, 0.50]"
     assert dropsweep._interval({"point": nan, "ci_low": nan, "ci_high": nan}) == "—"
     assert dropsweep._interval({}) == "—"
+
+
+def test_a_mean_of_zero_is_not_printed_negative() -> None:
+    """The worst fixed K's normalised mean is 0 by construction, often a rounding error below
+    it: the table reads 0.00, never -0.00 (a real negative value keeps its sign)."""
+    tiny = -1e-17
+    assert fnum(tiny, ".2f") == "0.00"
+    assert fnum(tiny, "+.3f") == "+0.000"
+    assert fnum(-0.004, ".2f") == "0.00"
+    assert fnum(-0.006, ".2f") == "-0.01"
+    assert fnum(0.0, "+.1f") == "+0.0"
+    s = {"mean": tiny, "n": 3, "ci_low": -0.32, "ci_high": 0.24}
+    assert dropsweep._summ(s, digits=2) == "0.00 [-0.32, 0.24], n=3"
+    assert dropsweep._interval({"point": tiny, "ci_low": -0.001, "ci_high": 0.2}) == (
+        "0.00 [0.00, 0.20]"
+    )

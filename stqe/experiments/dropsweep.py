@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from stqe.experiments import stats
-from stqe.experiments.formatting import _ci, _md_table, _num
+from stqe.experiments.formatting import _ci, _md_table, _num, fnum
 from stqe.experiments.pairs import verdict
 from stqe.experiments.runs import Run, _algo_key, _envs, planned_by_group
 
@@ -342,16 +342,15 @@ def _interval(d: dict[str, Any], digits: int = 2) -> str:
     if point is None or not math.isfinite(point):  # a point of 0.0 is a value, not a blank
         return "—"
     if not math.isfinite(d["ci_low"]):
-        return f"{d['point']:.{digits}f} (n<2)"
-    ci = f"[{d['ci_low']:.{digits}f}, {d['ci_high']:.{digits}f}]"
-    return f"{d['point']:.{digits}f} {ci}"
+        return f"{_num(d['point'], digits)} (n<2)"
+    return f"{_num(d['point'], digits)} [{_num(d['ci_low'], digits)}, {_num(d['ci_high'], digits)}]"
 
 
 def _summ(s: dict[str, Any], digits: int = 1, signed: bool = False) -> str:
     if s["n"] == 0:
         return "—"
     fmt = f"+.{digits}f" if signed else f".{digits}f"
-    return f"{s['mean']:{fmt}} {_ci(s, fmt)}, n={s['n']}"
+    return f"{fnum(s['mean'], fmt)} {_ci(s, fmt)}, n={s['n']}"
 
 
 def _not_started(fam: dict[str, Any], planned: Sequence[dict[str, Any]]) -> list[str]:

@@ -7,8 +7,19 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 
+def fnum(x: float, spec: str) -> str:
+    """``format(x, spec)`` without a negative zero: a value that rounds to zero reads "0.00"
+    (or "+0.00" for a signed spec), not "-0.00" (what Python 3.11's ``z`` option does; the
+    project supports 3.10). A normalised score of exactly 0 by construction often lands a
+    rounding error below zero."""
+    s = format(x, spec)
+    if s.startswith("-") and math.isfinite(x) and float(s) == 0.0:
+        s = ("+" if "+" in spec else "") + s[1:]
+    return s
+
+
 def _num(x: Any, digits: int = 1) -> str:
-    return "—" if x is None or not math.isfinite(float(x)) else f"{float(x):.{digits}f}"
+    return "—" if x is None or not math.isfinite(float(x)) else fnum(float(x), f".{digits}f")
 
 
 def _ci(s: dict[str, Any], fmt: str | None = None) -> str:
@@ -17,7 +28,7 @@ def _ci(s: dict[str, Any], fmt: str | None = None) -> str:
         return "(n<2)"
     if fmt is None:
         return f"[{_num(s['ci_low'])}, {_num(s['ci_high'])}]"
-    return f"[{s['ci_low']:{fmt}}, {s['ci_high']:{fmt}}]"
+    return f"[{fnum(s['ci_low'], fmt)}, {fnum(s['ci_high'], fmt)}]"
 
 
 def _verdict_text(verdict: str) -> str:

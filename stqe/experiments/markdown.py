@@ -56,7 +56,7 @@ def _hours_cell(s: dict[str, Any] | None, digits: int = 2) -> str:
     if not s or s["n"] == 0:
         return "—"
     v = s["values"]
-    return f"{s['mean']:.{digits}f} ({min(v):.{digits}f}–{max(v):.{digits}f})"
+    return f"{_num(s['mean'], digits)} ({_num(min(v), digits)}–{_num(max(v), digits)})"
 
 
 def _cell_md(s: dict[str, Any], bold: bool) -> str:
