@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from stqe.experiments import dropsweep, report, stats
+from stqe.experiments import dropsweep, markdown, report, stats
 from stqe.experiments.formatting import fnum
 from stqe.experiments.runs import find_runs, group_runs, load_run
 from stqe.presets import make_config
@@ -518,3 +518,5 @@ def test_a_mean_of_zero_is_not_printed_negative() -> None:
     assert dropsweep._interval({"point": tiny, "ci_low": -0.001, "ci_high": 0.2}) == (
         "0.00 [0.00, 0.20]"
     )
+    probe = {"mean": -1e-5, "n": 3, "ci_low": -0.01, "ci_high": 0.01}
+    assert markdown._probe_cell(probe) == "+0.000 [-0.010, +0.010]"

@@ -22,7 +22,7 @@ from __future__ import annotations
 from typing import Any
 
 from stqe.experiments import stats
-from stqe.experiments.formatting import _ci, _md_table, fnum
+from stqe.experiments.formatting import _md_table, _mean_ci, fnum
 from stqe.experiments.runs import Run
 
 #: calibration.csv column -> key in the report, and its label in report.md.
@@ -76,7 +76,7 @@ def _cell(s: dict[str, Any] | None, fmt: str) -> str:
     """``mean [low, high]`` of a summary (one seed: the value alone)."""
     if s is None:
         return "—"
-    return f"{fnum(s['mean'], fmt)} {_ci(s, fmt)}" if s["n"] >= 2 else fnum(s["mean"], fmt)
+    return _mean_ci(s, fmt) if s["n"] >= 2 else fnum(s["mean"], fmt)
 
 
 def markdown(rows: list[dict[str, Any]]) -> list[str]:

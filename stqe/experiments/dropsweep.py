@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from stqe.experiments import stats
-from stqe.experiments.formatting import _ci, _md_table, _num, fnum
+from stqe.experiments.formatting import _md_table, _mean_ci, _num
 from stqe.experiments.pairs import verdict
 from stqe.experiments.runs import Run, _algo_key, _envs, planned_by_group
 
@@ -350,7 +350,7 @@ def _summ(s: dict[str, Any], digits: int = 1, signed: bool = False) -> str:
     if s["n"] == 0:
         return "—"
     fmt = f"+.{digits}f" if signed else f".{digits}f"
-    return f"{fnum(s['mean'], fmt)} {_ci(s, fmt)}, n={s['n']}"
+    return f"{_mean_ci(s, fmt)}, n={s['n']}"
 
 
 def _not_started(fam: dict[str, Any], planned: Sequence[dict[str, Any]]) -> list[str]:
@@ -548,7 +548,7 @@ def _across_markdown(fam: dict[str, Any]) -> list[str]:
         m = v["mean_normalized"]
         to_best, to_worst = m["mean"] - 1, m["mean"]
         lines += [
-            f"In one line: {t} scores {m['mean']:.2f} {_ci(m, '.2f')} on the scale where the "
+            f"In one line: {t} scores {_mean_ci(m, '.2f')} on the scale where the "
             f"per-env best fixed K is 1 and the worst 0: {_gap(to_best)} the best K chosen "
             f"with hindsight, and {_gap(to_worst, 'of it ')} a wrongly chosen K.",
             "",

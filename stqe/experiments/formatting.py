@@ -31,6 +31,11 @@ def _ci(s: dict[str, Any], fmt: str | None = None) -> str:
     return f"[{fnum(s['ci_low'], fmt)}, {fnum(s['ci_high'], fmt)}]"
 
 
+def _mean_ci(s: dict[str, Any], fmt: str) -> str:
+    """``mean [low, high]`` of a summary, both in ``fmt`` (the cell every report table uses)."""
+    return f"{fnum(s['mean'], fmt)} {_ci(s, fmt)}"
+
+
 def _verdict_text(verdict: str) -> str:
     return "— (one algorithm)" if verdict == "n/a" else verdict
 

@@ -9,7 +9,7 @@ from stqe.experiments import stats
 from stqe.experiments.calibstages import markdown as calibstages_markdown
 from stqe.experiments.dropsweep import markdown as dropsweep_markdown
 from stqe.experiments.figures import zoom_bottom
-from stqe.experiments.formatting import _ci, _md_table, _num, _verdict_text
+from stqe.experiments.formatting import _ci, _md_table, _mean_ci, _num, _verdict_text
 from stqe.experiments.pairs import markdown as pairs_markdown
 from stqe.experiments.runs import planned_by_group
 
@@ -36,7 +36,7 @@ def planned_markdown(planned: Sequence[dict[str, Any]]) -> list[str]:
 def _probe_cell(s: dict[str, Any] | None) -> str:
     if not s or s["n"] == 0:
         return "—"
-    return f"{s['mean']:+.3f} {_ci(s, '+.3f')}"
+    return _mean_ci(s, "+.3f")
 
 
 def _compute_line(c: dict[str, Any]) -> str:
@@ -261,8 +261,8 @@ def _markdown(data: dict[str, Any], figures: dict[str, str]) -> str:
                     r["algo"],
                     r["env"],
                     str(r["n"]),
-                    f"{k['mean']:.2f} {_ci(k, '.2f')}",
-                    f"{b['mean']:+.3f} {_ci(b, '+.3f')}",
+                    _mean_ci(k, ".2f"),
+                    _mean_ci(b, "+.3f"),
                     per_seed,
                 ]
             )

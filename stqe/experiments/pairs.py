@@ -30,7 +30,7 @@ from typing import Any
 
 from stqe.errors import StqeError
 from stqe.experiments import stats
-from stqe.experiments.formatting import _ci
+from stqe.experiments.formatting import _mean_ci
 
 
 def parse_pairs(values: Sequence[str] | None) -> list[tuple[str, str]]:
@@ -159,7 +159,7 @@ def markdown(table: list[dict[str, Any]], ci_text: str) -> list[str]:
         ]
         for r in p["stages"]:
             d = r["diff"]
-            cell = "—" if d["n"] == 0 else f"{d['mean']:+.1f} {_ci(d, '+.1f')}"
+            cell = "—" if d["n"] == 0 else _mean_ci(d, "+.1f")
             lines.append(
                 f"| {r['label']} | {cell} | {d['n']} | {r['a_ahead']}/{d['n']} | "
                 f"{_p(r['sign_test_p'])} | {_p(r['t_test_p'])} | {r['verdict']} |"
