@@ -228,6 +228,30 @@ def test_time_left_of_a_sweep_reads_the_finished_runs_speed(tmp_path: Path) -> N
     assert sweep.time_left(40.0) == pytest.approx(sac_left + (steps - warmup - 1200) / 2.0)
 
 
+def test_a_runs_own_speed_leaves_out_its_warm_up(tmp_path: Path) -> None:
+    """The warm-up's steps take no updates and run far faster: moves seen during it are not
+    part of a run's own speed (a window that held them once read "about 71 min left" for
+    ~2.3 h of work, just after a warm-up)."""
+    now = [0.0]
+    progress = Progress(io.StringIO(), clock=lambda: now[0])
+    sweep = Sweep(from_flags(["stqe"], ["Pendulum-v1"], "0", tmp_path / "sw"), progress=progress)
+    sweep.plan()
+    run = sweep.states[0]
+    steps, warmup = int(run.config["run"]["steps"]), int(run.config["run"]["warmup"])
+    run.path.mkdir(parents=True)
+    lock = RunLock(run.path)
+    try:
+        # 300 steps of warm-up in 10 s (30 steps/s), then 2 steps/s once updates began
+        for t, step in ((0.0, warmup - 300), (10.0, warmup), (110.0, warmup + 200)):
+            now[0] = t
+            write_status(run.path, status="running", env_step=step, steps=steps)
+            sweep._poll([0])
+    finally:
+        lock.release()
+    assert sweep._own[0] == pytest.approx(2.0)  # 200 steps in 100 s; with the warm-up: 500 in 110 s
+    assert sweep.time_left(40.0) == pytest.approx((steps - warmup - 200) / 2.0)
+
+
 def test_flags_and_toml_give_the_same_runs(tmp_path: Path) -> None:
     path = _toml(
         tmp_path / "s.toml",

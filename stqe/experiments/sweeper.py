@@ -242,8 +242,12 @@ class Sweep:
             if s.seen_step is None or step < s.seen_step:
                 s.seen_step = step
             s.env_step = step
-            speed = self._run_rates.setdefault(key, MoveRate())  # its own, for time_left
-            self._own[key] = speed.rate(self.progress.clock(), step)
+            if step >= int(s.config["run"]["warmup"]):
+                # its own speed, for time_left, from moves after the warm-up only: the
+                # warm-up's steps take no updates and run hundreds of times faster, and a
+                # window that still held them read minutes left for hours of work
+                speed = self._run_rates.setdefault(key, MoveRate())
+                self._own[key] = speed.rate(self.progress.clock(), step)
         if changed:
             self._write()
 
