@@ -5,8 +5,8 @@ Each row of a per-run table is checked against its run directory's eval.csv: the
 returns, the final return, the score (the mean over evaluations), the per-seed normalised score
 (that seed's best fixed K = 1, worst = 0) and the bias probe at the last evaluation. Every
 finished run of the study must have its row, so a run committed without one fails here.
-Phase 1's per-env and across-env summary tables are checked cell by cell against the phase-1
-report's report.json (its drop sweep).
+Phase 1's per-env and across-env summary tables (now in docs/robustness.md, the study's record)
+are checked cell by cell against the phase-1 report's report.json (its drop sweep).
 The seed study's Table 1 is checked cell by cell against its report's stage table.
 """
 
@@ -33,11 +33,11 @@ def _num(x: float, fmt: str) -> str:
     return format(x, fmt).replace("-", "−")
 
 
-def _section_text(heading: str) -> str:
-    """README's text under ``heading``, to the next heading of its level."""
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+def _section_text(heading: str, doc: str = "README.md") -> str:
+    """``doc``'s text under ``heading``, to the next heading of its level."""
+    text = (ROOT / doc).read_text(encoding="utf-8")
     start = text.index(heading) + len(heading)
-    end = text.find("\n### ", start)
+    end = text.find("\n" + heading.split(" ")[0] + " ", start)
     return text[start : end if end >= 0 else len(text)]
 
 
@@ -172,6 +172,7 @@ def test_the_seed_study_table_is_its_reports_stage_table() -> None:
 
 
 PHASE1 = ROOT / "benchmarks/results/robustness/phase1/report.json"
+PHASE1_SECTION = "## Phase 1: Hopper-v5 and HalfCheetah-v5, seeds 0–2"
 PER_ENV = "| env | best, worst fixed K (score) | tuned | score |"
 ACROSS = "| across "
 
@@ -200,9 +201,10 @@ def _k(sweep: dict, label: str) -> str:
 
 
 def test_the_phase_1_tables_are_the_phase_1_reports() -> None:
-    """README's per-env and across-env summary tables are the phase-1 report's drop sweep."""
+    """The record's (docs/robustness.md) phase-1 per-env and across-env summary tables are the
+    phase-1 report's drop sweep."""
     sweep = json.loads(PHASE1.read_text(encoding="utf-8"))["drop_sweep"][0]
-    text = _section_text(SECTION)
+    text = _section_text(PHASE1_SECTION, "docs/robustness.md")
     _, rows = _rows_under(text, PER_ENV)
     expected = []
     for env, e in sweep["envs"].items():
