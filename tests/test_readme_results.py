@@ -200,11 +200,25 @@ def _k(sweep: dict, label: str) -> str:
     return _num(sweep["fixed"][label], "g")
 
 
-def test_the_phase_1_tables_are_the_phase_1_reports() -> None:
-    """The record's (docs/robustness.md) phase-1 per-env and across-env summary tables are the
-    phase-1 report's drop sweep."""
-    sweep = json.loads(PHASE1.read_text(encoding="utf-8"))["drop_sweep"][0]
-    text = _section_text(PHASE1_SECTION, "docs/robustness.md")
+def _joined(names: list[str]) -> str:
+    """``A and B``, ``A, B and C``: how the across-env table's header lists the envs."""
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} and {names[-1]}"
+
+
+#: (doc, the heading of its section, the report whose drop sweep its summary tables are)
+SUMMARIES = {
+    "phase 1": ("docs/robustness.md", PHASE1_SECTION, PHASE1),
+}
+
+
+@pytest.mark.parametrize("name", SUMMARIES)
+def test_a_summary_table_is_its_reports_drop_sweep(name: str) -> None:
+    """A per-env and an across-env summary table (phase 1's in the study's record,
+    docs/robustness.md) are the named report's drop sweep, cell by cell; an across-env table
+    with an IQM column has it checked too."""
+    doc, heading, report = SUMMARIES[name]
+    sweep = json.loads(report.read_text(encoding="utf-8"))["drop_sweep"][0]
+    text = _section_text(heading, doc)
     _, rows = _rows_under(text, PER_ENV)
     expected = []
     for env, e in sweep["envs"].items():
@@ -222,12 +236,18 @@ def test_the_phase_1_tables_are_the_phase_1_reports() -> None:
     across, single = sweep["across"], sweep["across"]["single"]
     seeds = across["seeds"]
     head, rows = _rows_under(text, ACROSS)
-    assert head[0] == f"across {' and '.join(across['envs'])}, seeds {seeds[0]}–{seeds[-1]}"
-    assert head[2] == f"− best single K (K = {_k(sweep, single['label'])}) [t interval]"
+    assert head[0] == f"across {_joined(across['envs'])}, seeds {seeds[0]}–{seeds[-1]}"
+    iqm = head[2] == "IQM normalised [95 % CI]"
+    assert head[-1] == f"− best single K (K = {_k(sweep, single['label'])}) [t interval]"
+    assert len(head) == 3 + iqm
     expected = []
     for lb in [*sweep["fixed"], *sweep["tuned"]]:
         name = f"`{lb}` (K = {_k(sweep, lb)})" if lb in sweep["fixed"] else f"`{lb}`"
         c = single["vs"][single["label"]].get(lb)
         diff = "" if c is None else _diff(c, lb, "+.2f")
-        expected.append([name, _ci(across["variants"][lb]["mean_normalized"]), diff])
+        v = across["variants"][lb]
+        q = v["iqm_normalized"]
+        cells = [_ci(v["mean_normalized"])]
+        cells += [_ci({"mean": q["point"], "ci_low": q["ci_low"], "ci_high": q["ci_high"]})] * iqm
+        expected.append([name, *cells, diff])
     assert rows == expected
