@@ -208,14 +208,19 @@ def _joined(names: list[str]) -> str:
 #: (doc, the heading of its section, the report whose drop sweep its summary tables are)
 SUMMARIES = {
     "phase 1": ("docs/robustness.md", PHASE1_SECTION, PHASE1),
+    "seeds 0-2": (
+        "README.md",
+        SECTION,
+        ROOT / "benchmarks/results/robustness/seeds0-2/report.json",
+    ),
 }
 
 
 @pytest.mark.parametrize("name", SUMMARIES)
 def test_a_summary_table_is_its_reports_drop_sweep(name: str) -> None:
     """A per-env and an across-env summary table (phase 1's in the study's record,
-    docs/robustness.md) are the named report's drop sweep, cell by cell; an across-env table
-    with an IQM column has it checked too."""
+    docs/robustness.md; seeds 0–2 of the three tasks in README) are the named report's drop
+    sweep, cell by cell; an across-env table with an IQM column has it checked too."""
     doc, heading, report = SUMMARIES[name]
     sweep = json.loads(report.read_text(encoding="utf-8"))["drop_sweep"][0]
     text = _section_text(heading, doc)
