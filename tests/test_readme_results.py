@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from stqe.experiments.formatting import fnum
 from stqe.experiments.spec_toml import read_toml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,8 +30,9 @@ SECTION = "### Does STQE replace tuning K?"
 
 
 def _num(x: float, fmt: str) -> str:
-    """A figure as the README writes it: a typographic minus, e.g. ``−0.011``."""
-    return format(x, fmt).replace("-", "−")
+    """A figure as the README writes it: a typographic minus, e.g. ``−0.011``, and no negative
+    zero (a return of −0.3 reads "0", as in the report's tables)."""
+    return fnum(x, fmt).replace("-", "−")
 
 
 def _section_text(heading: str, doc: str = "README.md") -> str:
